@@ -1,0 +1,1 @@
+"""The recursions of the CMTM framework (pure-torch reference implementations)."""

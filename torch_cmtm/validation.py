@@ -1,0 +1,85 @@
+"""Input checks shared by every public function: clear Python errors instead of wrong numbers."""
+from __future__ import annotations
+
+from typing import Optional, Sequence, Tuple
+
+import torch
+
+from .model import Model
+
+__all__ = ["check_state", "model_for"]
+
+
+def model_for(model: Model, dtype: torch.dtype, device: torch.device) -> Model:
+    """The model's tensors in ``dtype``/``device`` (cached on the model)."""
+    if not isinstance(model, Model):
+        raise TypeError(f"expected a torch_cmtm.Model, got {type(model).__name__}")
+    if model.M.dtype == dtype and model.M.device == device:
+        return model
+    cache = model.__dict__.setdefault("_casts", {})
+    key = (dtype, str(device))
+    if key not in cache:
+        cache[key] = model.to(dtype=dtype, device=device)
+        cache[key]._casts = {}
+    return cache[key]
+
+
+def _as_tensor(name: str, x, like: Optional[torch.Tensor], default_dtype: torch.dtype) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x
+    try:
+        return torch.as_tensor(x, dtype=like.dtype if like is not None else default_dtype,
+                               device=like.device if like is not None else None)
+    except Exception as e:  # noqa: BLE001
+        raise TypeError(f"{name}: expected a tensor, got {type(x).__name__}") from e
+
+
+def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str] = ("q",),
+                check_finite: bool = True) -> Tuple[Model, torch.Tensor, Optional[torch.Tensor], Optional[torch.Tensor]]:
+    """Validate (q, qd, qdd) against ``model``; missing optional ones become zeros.
+
+    Returns the model cast to the inputs' dtype/device and the three tensors (same batch shape).
+    """
+    if not isinstance(model, Model):
+        raise TypeError(f"{fn}: first argument must be a torch_cmtm.Model, got {type(model).__name__}")
+    q = _as_tensor("q", q, None, model.dtype)
+    vals = {"q": q, "qd": qd, "qdd": qdd}
+    for k in ("qd", "qdd"):
+        if vals[k] is None:
+            if k in need:
+                raise TypeError(f"{fn}: {k} is required")
+        else:
+            vals[k] = _as_tensor(k, vals[k], q, model.dtype)
+    sizes = {"q": model.nq, "qd": model.nv, "qdd": model.nv}
+    for k, x in vals.items():
+        if x is None:
+            continue
+        if x.dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"{fn}: {k} must be float32 or float64, got {x.dtype}")
+        if x.dtype != q.dtype:
+            raise TypeError(f"{fn}: mixed dtypes: q is {q.dtype} but {k} is {x.dtype}")
+        if x.device != q.device:
+            raise ValueError(f"{fn}: mixed devices: q is on {q.device} but {k} is on {x.device}")
+        if x.dim() == 0 or x.shape[-1] != sizes[k]:
+            raise ValueError(f"{fn}: {k} has shape {tuple(x.shape)}, expected (..., {sizes[k]}) for model "
+                             f"{model.name!r} (n{'q' if k == 'q' else 'v'} = {sizes[k]})")
+        if x.shape[:-1] != q.shape[:-1]:
+            raise ValueError(f"{fn}: batch shapes differ: q is {tuple(q.shape)}, {k} is {tuple(x.shape)}")
+        if check_finite and not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{fn}: {k} contains non-finite values (NaN or inf)")
+    m = model_for(model, q.dtype, q.device)
+    batch = q.shape[:-1]
+    qd = vals["qd"] if vals["qd"] is not None else q.new_zeros(batch + (model.nv,))
+    qdd = vals["qdd"] if vals["qdd"] is not None else q.new_zeros(batch + (model.nv,))
+    return m, q, qd, qdd
+
+
+def gravity_acc(model: Model, gravity, like: torch.Tensor) -> torch.Tensor:
+    """The base acceleration ``[-g; 0]`` (DESIGN.md), gravity overridable per call."""
+    g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=like.dtype, device=like.device)
+    if g.shape[-1:] != (3,):
+        raise ValueError(f"gravity must have shape (3,) (or (..., 3)), got {tuple(g.shape)}")
+    if not bool(torch.isfinite(g).all()):
+        raise ValueError("gravity contains non-finite values")
+    g = g.to(dtype=like.dtype, device=like.device)
+    return torch.cat((-g, torch.zeros_like(g)), -1).expand(like.shape[:-1] + (6,))
