@@ -1,37 +1,158 @@
-"""Dispatch between the pure-torch reference and (later) the C++ extension and custom autograd."""
+"""Dispatch: C++ extension or pure torch for the forward passes; analytic autograd Functions or the
+pure-autograd twin for gradients.
+
+- Forward values come from the C++ extension for CPU tensors when it is built (``_cpp.available()``),
+  otherwise from the pure-torch reference (any device). ``set_backend("torch")`` or
+  ``TORCH_CMTM_FORCE_TORCH=1`` forces the reference.
+- When a gradient is needed, the analytic :mod:`torch_cmtm.autograd` Functions are used
+  (``set_gradient_mode("analytic")``, the default) or the very same torch recursions are differentiated
+  by autograd (``set_gradient_mode("autograd")``: the twin, for tests and benchmarks).
+"""
 from __future__ import annotations
+
+import contextlib
 
 import torch
 
+from . import _cpp
+from .algorithms import derivatives as der
 from .algorithms import dynamics as dyn
-from .algorithms.kinematics import body_states, link_states
+from .algorithms.kinematics import BodyStates, body_states, link_states
 
+__all__ = ["set_gradient_mode", "get_gradient_mode", "gradient_mode", "set_backend", "get_backend",
+           "uses_cpp"]
+
+_GRAD_MODE = "analytic"
+_BACKEND = "auto"
+
+
+def set_gradient_mode(mode: str) -> None:
+    """``"analytic"`` (custom backward from the paper's Jacobians) or ``"autograd"`` (the pure-autograd twin)."""
+    global _GRAD_MODE
+    if mode not in ("analytic", "autograd"):
+        raise ValueError(f"gradient mode must be 'analytic' or 'autograd', got {mode!r}")
+    _GRAD_MODE = mode
+
+
+def get_gradient_mode() -> str:
+    return _GRAD_MODE
+
+
+@contextlib.contextmanager
+def gradient_mode(mode: str):
+    old = _GRAD_MODE
+    set_gradient_mode(mode)
+    try:
+        yield
+    finally:
+        set_gradient_mode(old)
+
+
+def set_backend(name: str) -> None:
+    """``"auto"`` (C++ for CPU tensors when built), ``"torch"`` (pure torch everywhere) or ``"cpp"``
+    (C++ required: raises if the extension did not load)."""
+    global _BACKEND
+    if name not in ("auto", "torch", "cpp"):
+        raise ValueError(f"backend must be 'auto', 'torch' or 'cpp', got {name!r}")
+    if name == "cpp" and not _cpp.available():
+        raise RuntimeError(f"the C++ extension torch_cmtm._C is not available: {_cpp.load_error()}")
+    _BACKEND = name
+
+
+def get_backend() -> str:
+    return _BACKEND
+
+
+def _wrapped(t: torch.Tensor) -> bool:
+    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+
+
+def uses_cpp(q: torch.Tensor) -> bool:
+    """Whether a forward pass on ``q`` goes through the C++ extension."""
+    return _BACKEND != "torch" and _cpp.available() and q.device.type == "cpu" and not _wrapped(q)
+
+
+def _needs_grad(*ts) -> bool:
+    return any(_wrapped(t) for t in ts) or (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
+
+
+def _twin(*ts) -> bool:
+    return _GRAD_MODE == "autograd" and _needs_grad(*ts)
+
+
+# ---- primitives used by the autograd Functions ------------------------------------------------------
+
+def forward_states(m, q, qd, qdd, base_acc, with_forces: bool):
+    """Values of one forward pass (no autograd graph): body states and, if asked, forces."""
+    if uses_cpp(q):
+        return _cpp.forward(m, q, qd, qdd, base_acc, with_forces)
+    with torch.no_grad():
+        bs = body_states(m, q, qd, qdd, base_acc)
+        return bs, (dyn.body_forces(m, bs) if with_forces else None)
+
+
+def dynamics_vjp(m, bs, fr, qd, g_tau, g_F):
+    if uses_cpp(qd) and hasattr(_cpp, "dynamics_vjp"):
+        return _cpp.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+    return der.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+
+
+# ---- what the public API calls ----------------------------------------------------------------------
 
 def _zero_acc(q):
     return q.new_zeros(q.shape[:-1] + (6,))
 
 
+def body_kinematics(m, q, qd, qdd) -> BodyStates:
+    """Body states with zero base acceleration, differentiable in the active gradient mode."""
+    if _twin(q, qd, qdd):
+        return body_states(m, q, qd, qdd, _zero_acc(q))
+    if _needs_grad(q, qd, qdd):
+        from .autograd import KinematicsFn
+        return BodyStates(*KinematicsFn.apply(q, qd, qdd, m, _zero_acc(q)))
+    return forward_states(m, q, qd, qdd, _zero_acc(q), False)[0]
+
+
 def link_kinematics(m, q, qd, qdd):
-    bs = body_states(m, q, qd, qdd, _zero_acc(q))
-    return link_states(m, bs)
+    if not _needs_grad(q, qd, qdd) and uses_cpp(q) and hasattr(_cpp, "link_kinematics"):
+        return _cpp.link_kinematics(m, q, qd, qdd)
+    return link_states(m, body_kinematics(m, q, qd, qdd))
+
+
+def _dynamics(m, q, qd, qdd, base_acc):
+    """(tau, F_ex), differentiable in the active gradient mode."""
+    if _twin(q, qd, qdd):
+        bs = body_states(m, q, qd, qdd, base_acc)
+        fj = dyn.body_forces(m, bs).fj
+        return dyn.torques_from(m, fj), dyn.external_wrench_from(m, bs, fj)
+    from .autograd import DynamicsFn
+    out = DynamicsFn.apply(q, qd, qdd, m, base_acc)
+    return out[0], out[1]
 
 
 def rnea(m, q, qd, qdd, base_acc):
-    bs = body_states(m, q, qd, qdd, base_acc)
-    return dyn.torques_from(m, dyn.body_forces(m, bs).fj)
+    if not _needs_grad(q, qd, qdd):
+        if uses_cpp(q) and hasattr(_cpp, "rnea"):
+            return _cpp.rnea(m, q, qd, qdd, base_acc)
+        with torch.no_grad():
+            bs = body_states(m, q, qd, qdd, base_acc)
+            return dyn.torques_from(m, dyn.body_forces(m, bs).fj)
+    return _dynamics(m, q, qd, qdd, base_acc)[0]
 
 
 def external_wrench(m, q, qd, qdd, base_acc):
-    bs = body_states(m, q, qd, qdd, base_acc)
-    return dyn.external_wrench_from(m, bs, dyn.body_forces(m, bs).fj)
+    if not _needs_grad(q, qd, qdd) and uses_cpp(q) and hasattr(_cpp, "external_wrench"):
+        return _cpp.external_wrench(m, q, qd, qdd, base_acc)
+    return _dynamics(m, q, qd, qdd, base_acc)[1]
 
 
 def center_of_mass(m, q, qd, qdd, with_vel, with_acc):
-    bs = body_states(m, q, qd, qdd, _zero_acc(q))
-    return dyn.com_from_states(m, bs, with_vel, with_acc)
+    return dyn.com_from_states(m, body_kinematics(m, q, qd, qdd), with_vel, with_acc)
 
 
 def mass_matrix(m, q):
+    if not _needs_grad(q) and uses_cpp(q) and hasattr(_cpp, "mass_matrix"):
+        return _cpp.mass_matrix(m, q)
+    # dM/dq (rarely needed) is taken by autograd through the CRBA reference
     z = q.new_zeros(q.shape[:-1] + (m.nv,))
-    bs = body_states(m, q, z, z, _zero_acc(q))
-    return dyn.mass_matrix_from(m, bs)
+    return dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q)))

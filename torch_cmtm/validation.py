@@ -10,6 +10,11 @@ from .model import Model
 __all__ = ["check_state", "model_for"]
 
 
+def _wrapped(t: torch.Tensor) -> bool:
+    """Inside torch.func transforms values cannot be inspected (no data-dependent checks there)."""
+    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+
+
 def model_for(model: Model, dtype: torch.dtype, device: torch.device) -> Model:
     """The model's tensors in ``dtype``/``device`` (cached on the model)."""
     if not isinstance(model, Model):
@@ -65,7 +70,7 @@ def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str]
                              f"{model.name!r} (n{'q' if k == 'q' else 'v'} = {sizes[k]})")
         if x.shape[:-1] != q.shape[:-1]:
             raise ValueError(f"{fn}: batch shapes differ: q is {tuple(q.shape)}, {k} is {tuple(x.shape)}")
-        if check_finite and not bool(torch.isfinite(x).all()):
+        if check_finite and not _wrapped(x) and not bool(torch.isfinite(x).all()):
             raise ValueError(f"{fn}: {k} contains non-finite values (NaN or inf)")
     m = model_for(model, q.dtype, q.device)
     batch = q.shape[:-1]
@@ -79,7 +84,7 @@ def gravity_acc(model: Model, gravity, like: torch.Tensor) -> torch.Tensor:
     g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=like.dtype, device=like.device)
     if g.shape[-1:] != (3,):
         raise ValueError(f"gravity must have shape (3,) (or (..., 3)), got {tuple(g.shape)}")
-    if not bool(torch.isfinite(g).all()):
+    if not _wrapped(g) and not bool(torch.isfinite(g).all()):
         raise ValueError("gravity contains non-finite values")
     g = g.to(dtype=like.dtype, device=like.device)
     return torch.cat((-g, torch.zeros_like(g)), -1).expand(like.shape[:-1] + (6,))

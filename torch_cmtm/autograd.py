@@ -1,0 +1,128 @@
+"""``torch.autograd.Function``s whose backward applies the analytic Jacobians (no graph through the recursions).
+
+Two Functions cover every public quantity:
+  - :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
+    anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
+  - :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
+Backward passes are the O(n) VJPs of :mod:`torch_cmtm.algorithms.derivatives`, in the tangent coordinates
+of DESIGN.md, then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
+Both support ``torch.func`` (``setup_context`` + ``generate_vmap_rule``) so ``jacrev``/``vmap`` work.
+Double backward (Hessians) is not supported and raises.
+"""
+from __future__ import annotations
+
+import torch
+
+from . import so3
+from .algorithms import derivatives as der
+from .algorithms.dynamics import Forces
+from .algorithms.kinematics import BodyStates
+from .model import FREE, SPHERICAL, Model
+
+__all__ = ["KinematicsFn", "DynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
+
+
+def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """Map a cotangent w.r.t. the local tangent ``dq`` to one w.r.t. the coordinates ``q``.
+
+    Spherical: ``d alpha = Jr(r) dr`` so ``g_r = Jr^T g``. Free ``[p, r]``: ``d alpha_lin = exp(r)^T dp``
+    (the world position moves the body along ``R``), so ``g_p = exp(r) g_lin`` and ``g_r = Jr^T g_ang``.
+    """
+    parts, last = [], 0
+    for b in range(model.nb):
+        t, s, n = model.jtype[b], model.q_start[b], model.nqj[b]
+        if t not in (SPHERICAL, FREE):
+            continue
+        parts.append(g[..., last:s])
+        if t == SPHERICAL:
+            r = q[..., s:s + 3]
+            parts.append((so3.right_jacobian(r).transpose(-1, -2) @ g[..., s:s + 3, None])[..., 0])
+        else:
+            r = q[..., s + 3:s + 6]
+            parts.append((so3.exp(r) @ g[..., s:s + 3, None])[..., 0])
+            parts.append((so3.right_jacobian(r).transpose(-1, -2) @ g[..., s + 3:s + 6, None])[..., 0])
+        last = s + n
+    if not parts:
+        return g
+    parts.append(g[..., last:])
+    return torch.cat(parts, -1)
+
+
+def coordinate_jacobian(model: Model, q: torch.Tensor) -> torch.Tensor:
+    """``d(tangent)/d(q)`` (..., nv, nq): block diagonal, identity except spherical/free joints."""
+    eye = torch.eye(model.nv, dtype=q.dtype, device=q.device).expand(q.shape[:-1] + (model.nv, model.nv))
+    # row i of C is the cotangent map applied to the unit covector e_i: e_i^T C
+    return tangent_to_coordinate_grad(model, q.unsqueeze(-2).expand(eye.shape[:-1] + (model.nq,)), eye)
+
+
+def _forward_impl():
+    from . import backend
+    return backend
+
+
+def _check_no_double_backward(*grads):
+    """``create_graph=True`` runs backward with grad mode on: the result would miss the dependence of the
+    saved forward states on the inputs, so refuse (torch.func transforms pass wrapped grads and are fine)."""
+    g = next((t for t in grads if t is not None), None)
+    if torch.is_grad_enabled() and g is not None and not torch._C._functorch.is_functorch_wrapped_tensor(g):
+        raise RuntimeError("torch_cmtm: double backward (Hessians) through the analytic Jacobians is not "
+                           "supported; use torch_cmtm.set_gradient_mode('autograd') for higher derivatives")
+
+
+class KinematicsFn(torch.autograd.Function):
+    """(q, qd, qdd) -> body (R, p, v, a) with zero base acceleration, and saved intermediates."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, qd, qdd, model, base_acc):
+        bs = _forward_impl().forward_states(model, q, qd, qdd, base_acc, with_forces=False)[0]
+        return tuple(bs)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        q, qd, qdd, model, base_acc = inputs
+        ctx.model = model
+        ctx.mark_non_differentiable(*output[2:4], *output[6:8])
+        ctx.save_for_backward(q, qd, *output)
+
+    @staticmethod
+    def backward(ctx, gR, gp, gRr, gpr, gv, ga, gvp, gap):
+        _check_no_double_backward(gR, gp, gv, ga)
+        q, qd, *saved = ctx.saved_tensors
+        bs = BodyStates(*saved)
+        m = ctx.model
+        z = lambda g, like: torch.zeros_like(like) if g is None else g
+        gq, gqd, gqdd = der.fk_vjp(m, bs, qd, z(gR, bs.R), z(gp, bs.p), z(gv, bs.v), z(ga, bs.a))
+        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None
+
+
+class DynamicsFn(torch.autograd.Function):
+    """(q, qd, qdd) -> (tau, F_ex) with the base acceleration ``[-g; 0]`` (not differentiated)."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, qd, qdd, model, base_acc):
+        bs, fr = _forward_impl().forward_states(model, q, qd, qdd, base_acc, with_forces=True)
+        from .algorithms.dynamics import external_wrench_from, torques_from
+        tau = torques_from(model, fr.fj)
+        F = external_wrench_from(model, bs, fr.fj)
+        return (tau, F) + tuple(bs) + (fr.fj,)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        q, qd, qdd, model, base_acc = inputs
+        ctx.model = model
+        ctx.mark_non_differentiable(*output[2:])
+        ctx.save_for_backward(q, qd, *output[2:])
+
+    @staticmethod
+    def backward(ctx, g_tau, g_F, *unused):
+        _check_no_double_backward(g_tau, g_F)
+        q, qd, *saved = ctx.saved_tensors
+        bs = BodyStates(*saved[:8])
+        fr = Forces(None, saved[8])
+        m = ctx.model
+        gq, gqd, gqdd = _forward_impl().dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None
