@@ -51,11 +51,17 @@ def to_pin(model: "tc.Model", pm, q, qd=None, qdd=None):
         jid = pm.getJointId(pname)
         j = pm.joints[jid]
         iq, iv = j.idx_q, j.idx_v
-        if model.joint_types[model.joint_names.index(name)] == "free":
+        jt = model.joint_types[model.joint_names.index(name)]
+        if jt == "free":
             p, r = q[s][:3], q[s][3:]
             quat = tc.so3.rotvec_to_quat(torch.as_tensor(r)).numpy()  # w x y z
             qp[iq:iq + 3] = p
             qp[iq + 3:iq + 7] = [quat[1], quat[2], quat[3], quat[0]]
+        elif jt == "spherical":
+            quat = tc.so3.rotvec_to_quat(torch.as_tensor(q[s])).numpy()  # w x y z
+            qp[iq:iq + 4] = [quat[1], quat[2], quat[3], quat[0]]
+        elif j.nq == 2 and j.nv == 1:  # Pinocchio's unbounded revolute: (cos, sin)
+            qp[iq:iq + 2] = [np.cos(q[s][0]), np.sin(q[s][0])]
         else:
             qp[iq:iq + j.nq] = q[s]
         if qd is not None:
@@ -72,3 +78,70 @@ def v_perm(model: "tc.Model", pm) -> np.ndarray:
         j = pm.joints[pm.getJointId(name)]
         P.extend(range(j.idx_v, j.idx_v + j.nv))
     return np.asarray(P)
+
+
+def random_state(model: "tc.Model", n: int, seed: int = 0, scale_v: float = 1.0, scale_a: float = 1.0):
+    """``n`` random states (numpy float64): q (n, nq), qd, qdd (n, nv).
+
+    Revolute/prismatic coordinates uniform in [-pi, pi] / [-0.5, 0.5] (inside URDF limits when they are
+    finite), free joints: position in [-1, 1]^3, rotation vector of angle < pi; spherical: angle < pi.
+    """
+    rng = np.random.default_rng(seed)
+    q = np.zeros((n, model.nq))
+    lo, hi = model.lower.double().numpy(), model.upper.double().numpy()
+    for name, jt in zip(model.joint_names, model.joint_types):
+        s = model.q_slice(name)
+        if jt == "free":
+            q[:, s.start:s.start + 3] = rng.uniform(-1, 1, (n, 3))
+            q[:, s.start + 3:s.stop] = _rand_rotvec(rng, n)
+        elif jt == "spherical":
+            q[:, s] = _rand_rotvec(rng, n)
+        else:
+            span = np.pi if jt == "revolute" else 0.5
+            a, b = max(lo[s.start], -span), min(hi[s.start], span)
+            q[:, s.start] = rng.uniform(a, b, n)
+    qd = scale_v * rng.standard_normal((n, model.nv))
+    qdd = scale_a * rng.standard_normal((n, model.nv))
+    return q, qd, qdd
+
+
+def _rand_rotvec(rng, n):
+    ax = rng.standard_normal((n, 3))
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    return ax * rng.uniform(0, np.pi - 1e-3, (n, 1))
+
+
+def pin_com_with_universe(pm, pd, qp, vp=None, ap=None):
+    """Pinocchio CoM (position, velocity, acceleration) including the mass merged into the universe
+    (``pm.inertias[0]``, e.g. a fixed base's root link), which ``pin.centerOfMass`` leaves out."""
+    import pinocchio as pin
+
+    vp = np.zeros(pm.nv) if vp is None else vp
+    ap = np.zeros(pm.nv) if ap is None else ap
+    pin.centerOfMass(pm, pd, qp, vp, ap)
+    m_rest = sum(pm.inertias[i].mass for i in range(1, pm.njoints))
+    m0 = pm.inertias[0].mass
+    c0 = pm.inertias[0].lever
+    mt = m_rest + m0
+    c = (m_rest * pd.com[0] + m0 * c0) / mt
+    return c, m_rest * pd.vcom[0] / mt, m_rest * pd.acom[0] / mt
+
+
+def pin_external_wrench(pm, pd):
+    """F_ex in the world frame about the origin from a finished ``pin.rnea``: the wrench of every joint
+    attached to the universe, mapped to the world (``liMi.act(f)``), plus the universe's own inertial
+    force under gravity (the mass merged into it). Independent of our recursion."""
+    import pinocchio as pin
+
+    F = np.zeros(6)
+    for j in range(1, pm.njoints):
+        if pm.parents[j] == 0:
+            F += pd.liMi[j].act(pd.f[j]).vector  # the universe is the world: liMi = oMi (set by rnea)
+    a0 = pin.Motion(-pm.gravity.linear, np.zeros(3))
+    F += (pm.inertias[0] * a0).vector
+    return F
+
+
+def zmp_np(F: np.ndarray, h: float = 0.0) -> np.ndarray:
+    """DESIGN.md: ZMP on z = h from F_ex = [f; n] (world, about the origin)."""
+    return np.array([-(F[4] - h * F[0]) / F[2], (F[3] + h * F[1]) / F[2]])

@@ -63,8 +63,11 @@ def _forward_impl():
 def _check_no_double_backward(*grads):
     """``create_graph=True`` runs backward with grad mode on: the result would miss the dependence of the
     saved forward states on the inputs, so refuse (torch.func transforms pass wrapped grads and are fine)."""
-    g = next((t for t in grads if t is not None), None)
-    if torch.is_grad_enabled() and g is not None and not torch._C._functorch.is_functorch_wrapped_tensor(g):
+    if not torch.is_grad_enabled() or torch._C._functorch.peek_interpreter_stack() is not None:
+        return
+    if any(t is not None and torch._C._functorch.is_functorch_wrapped_tensor(t) for t in grads):
+        return
+    if any(t is not None for t in grads):
         raise RuntimeError("torch_cmtm: double backward (Hessians) through the analytic Jacobians is not "
                            "supported; use torch_cmtm.set_gradient_mode('autograd') for higher derivatives")
 

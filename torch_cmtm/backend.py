@@ -84,7 +84,7 @@ def _twin(*ts) -> bool:
 
 def forward_states(m, q, qd, qdd, base_acc, with_forces: bool):
     """Values of one forward pass (no autograd graph): body states and, if asked, forces."""
-    if uses_cpp(q):
+    if uses_cpp(q) and hasattr(_cpp, "forward"):
         return _cpp.forward(m, q, qd, qdd, base_acc, with_forces)
     with torch.no_grad():
         bs = body_states(m, q, qd, qdd, base_acc)

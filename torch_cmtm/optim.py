@@ -82,6 +82,21 @@ def _viol(cons):
     return v, worst
 
 
+def _check_initial(w0, growth, who, name):
+    vals = list(w0.values()) if isinstance(w0, dict) else [w0]
+    if not (growth > 1) or not all(float(v) > 0 for v in vals):
+        raise ValueError(f"{who}: need {name} > 0 (a float or a dict name -> float) and growth > 1, "
+                         f"got {w0!r}, {growth!r}")
+
+
+def _initial(w0, name) -> float:
+    if isinstance(w0, dict):
+        if name not in w0:
+            raise ValueError(f"optim: no initial weight for constraint {name!r} (given: {sorted(w0)})")
+        return float(w0[name])
+    return float(w0)
+
+
 def _run(fun: Fun, params, batch_shape, merit, update, state, tol, max_outer, inner_iters, history_size,
          progress, desc, callback, method):
     params = _params_list(params)
@@ -144,17 +159,17 @@ def penalty_method(fun: Fun, params, batch_shape: Sequence[int] = (), weight0: f
     """Quadratic penalty method with L-BFGS inner solves and an increasing penalty schedule.
 
     Minimises ``f + sum_c w_c sum relu(g_c)^2`` with per-problem, per-group weights ``w_c`` (*batch,)
-    starting at ``weight0`` and multiplied by ``growth`` (capped at ``max_weight``) while group ``c`` of
+    starting at ``weight0`` (a float, or a dict name -> float per constraint group) and multiplied by ``growth`` (capped at ``max_weight``) while group ``c`` of
     that problem is violated by more than ``tol``. Stops per problem when every ``g <= tol``.
     """
-    if growth <= 1 or weight0 <= 0:
-        raise ValueError(f"penalty_method: need weight0 > 0 and growth > 1, got {weight0}, {growth}")
+    _check_initial(weight0, growth, "penalty_method", "weight0")
     state = {"w": {}}
 
     def merit(c, g, st):
         tot = 0.0 if c is None else c
         for k, gk in g.items():
-            w = st["w"].setdefault(k, torch.full(gk.shape[:-1], float(weight0), dtype=gk.dtype, device=gk.device))
+            w = st["w"].setdefault(k, torch.full(gk.shape[:-1], _initial(weight0, k), dtype=gk.dtype,
+                                                 device=gk.device))
             tot = tot + w * torch.relu(gk).square().sum(-1)
         return tot
 
@@ -173,18 +188,18 @@ def augmented_lagrangian(fun: Fun, params, batch_shape: Sequence[int] = (), rho0
                          progress: bool = True, callback=None) -> OptimResult:
     """Augmented Lagrangian (PHR) for ``g <= 0`` with L-BFGS inner solves.
 
-    Per problem and group: multipliers ``lam`` (*batch, m) from 0, ``lam <- relu(lam + rho g)`` after each
+    Per problem and group (``rho0``: a float or a dict name -> float): multipliers ``lam`` (*batch, m) from 0, ``lam <- relu(lam + rho g)`` after each
     inner solve; ``rho`` (*batch,) multiplied by ``growth`` when the group's worst violation is not below
     ``shrink`` times the previous one. ``history[i]["weight"]`` holds ``rho``.
     """
-    if growth <= 1 or rho0 <= 0:
-        raise ValueError(f"augmented_lagrangian: need rho0 > 0 and growth > 1, got {rho0}, {growth}")
+    _check_initial(rho0, growth, "augmented_lagrangian", "rho0")
     state = {"w": {}, "lam": {}, "prev": {}}
 
     def merit(c, g, st):
         tot = 0.0 if c is None else c
         for k, gk in g.items():
-            rho = st["w"].setdefault(k, torch.full(gk.shape[:-1], float(rho0), dtype=gk.dtype, device=gk.device))
+            rho = st["w"].setdefault(k, torch.full(gk.shape[:-1], _initial(rho0, k), dtype=gk.dtype,
+                                                   device=gk.device))
             lam = st["lam"].setdefault(k, torch.zeros_like(gk.detach()))
             r = rho[..., None]
             tot = tot + (torch.relu(lam + r * gk).square() - lam.square()).sum(-1) / (2 * rho)

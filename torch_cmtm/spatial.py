@@ -19,6 +19,12 @@ __all__ = [
 ]
 
 
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product over the last dim with full broadcasting of the leading dims."""
+    a, b = torch.broadcast_tensors(a, b)
+    return torch.linalg.cross(a, b)
+
+
 def _blocks(a, b, c, d):
     return torch.cat((torch.cat((a, b), -1), torch.cat((c, d), -1)), -2)
 
@@ -95,7 +101,7 @@ def S(v: torch.Tensor, dv: torch.Tensor) -> torch.Tensor:
 
 
 def S_inv(v: torch.Tensor, dv: torch.Tensor) -> torch.Tensor:
-    """Closed-form inverse of Eq. (13): ``[[E,0,0],[[v.],E,0],[[dv.]+[v.]^2, [v.], 2E]]``."""
+    """Closed-form inverse of Eq. (13): ``[[E,0,0],[[v.],E,0],[[dv.], [v.], 2E]]``."""
     Vx = motion_cross(v)
     E = torch.eye(6, dtype=v.dtype, device=v.device).expand(Vx.shape)
     Z = torch.zeros_like(Vx)
@@ -103,7 +109,7 @@ def S_inv(v: torch.Tensor, dv: torch.Tensor) -> torch.Tensor:
         (
             torch.cat((E, Z, Z), -1),
             torch.cat((Vx, E, Z), -1),
-            torch.cat((motion_cross(dv) + Vx @ Vx, Vx, 2 * E), -1),
+            torch.cat((motion_cross(dv), Vx, 2 * E), -1),
         ),
         -2,
     )
@@ -124,37 +130,37 @@ def cross_motion(v: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """``[v .] u`` without forming the matrix: ``[w x u_l + v x u_a; w x u_a]``."""
     w, vl = v[..., 3:], v[..., :3]
     ua = u[..., 3:]
-    return torch.cat((torch.linalg.cross(w, u[..., :3]) + torch.linalg.cross(vl, ua), torch.linalg.cross(w, ua)), -1)
+    return torch.cat((_cross(w, u[..., :3]) + _cross(vl, ua), _cross(w, ua)), -1)
 
 
 def cross_force_dual(v: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """``[v .]^T h = [h ^.] v = [f x w; f x v + n x w]`` (Eq. 35)."""
     w, vl = v[..., 3:], v[..., :3]
     f, n = h[..., :3], h[..., 3:]
-    return torch.cat((torch.linalg.cross(f, w), torch.linalg.cross(f, vl) + torch.linalg.cross(n, w)), -1)
+    return torch.cat((_cross(f, w), _cross(f, vl) + _cross(n, w)), -1)
 
 
 def transform_motion(R: torch.Tensor, p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``A(p, R) v``: child-frame twist to parent frame."""
     w = (R @ v[..., 3:, None])[..., 0]
-    return torch.cat(((R @ v[..., :3, None])[..., 0] + torch.linalg.cross(p, w), w), -1)
+    return torch.cat(((R @ v[..., :3, None])[..., 0] + _cross(p, w), w), -1)
 
 
 def inv_transform_motion(R: torch.Tensor, p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``A(p, R)^-1 v``: parent-frame twist to child frame."""
     Rt = R.transpose(-1, -2)
     w = v[..., 3:]
-    return torch.cat(((Rt @ (v[..., :3] - torch.linalg.cross(p, w))[..., None])[..., 0], (Rt @ w[..., None])[..., 0]), -1)
+    return torch.cat(((Rt @ (v[..., :3] - _cross(p, w))[..., None])[..., 0], (Rt @ w[..., None])[..., 0]), -1)
 
 
 def transform_force(R: torch.Tensor, p: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """``A(p, R)^-T h``: child-frame wrench to parent frame (``[R f; p x R f + R n]``)."""
     f = (R @ h[..., :3, None])[..., 0]
-    return torch.cat((f, torch.linalg.cross(p, f) + (R @ h[..., 3:, None])[..., 0]), -1)
+    return torch.cat((f, _cross(p, f) + (R @ h[..., 3:, None])[..., 0]), -1)
 
 
 def inv_transform_force(R: torch.Tensor, p: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """``A(p, R)^T h``: parent-frame wrench to child frame."""
     Rt = R.transpose(-1, -2)
     f = h[..., :3]
-    return torch.cat(((Rt @ f[..., None])[..., 0], (Rt @ (h[..., 3:] - torch.linalg.cross(p, f))[..., None])[..., 0]), -1)
+    return torch.cat(((Rt @ f[..., None])[..., 0], (Rt @ (h[..., 3:] - _cross(p, f))[..., None])[..., 0]), -1)

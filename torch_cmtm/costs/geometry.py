@@ -149,8 +149,14 @@ class Mesh(Obstacle):
         self.signed = bool(signed)
 
     def inside(self, points: np.ndarray) -> np.ndarray:
-        """Boolean ``(N,)``: points strictly inside the (watertight) mesh."""
-        return np.abs(winding_number(self.vertices, self.faces, points)) > 0.5
+        """Boolean ``(N,)``: points strictly inside the (watertight) mesh (winding number, evaluated only
+        for points in the mesh's bounding box)."""
+        lo, hi = self.vertices.min(0), self.vertices.max(0)
+        box = np.flatnonzero(((points >= lo) & (points <= hi)).all(1))
+        out = np.zeros(len(points), dtype=bool)
+        if len(box):
+            out[box] = np.abs(winding_number(self.vertices, self.faces, points[box])) > 0.5
+        return out
 
     def signed_distance(self, c):
         from .fcl_distance import fcl_signed_distance

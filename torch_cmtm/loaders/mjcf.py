@@ -49,9 +49,6 @@ from ..model import Model, ModelBuilder, ModelError
 
 __all__ = ["load_mjcf", "MujocoStateMap", "compile_mjcf"]
 
-_MJ_TYPES = None  # filled lazily: mujoco jnt_type -> our joint type name
-
-
 def _mujoco():
     try:
         import mujoco

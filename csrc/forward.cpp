@@ -1,0 +1,96 @@
+// Forward pass with every per-body output materialised: the C++ twin of
+// kinematics.body_states (the CMTM chain product, Eq. 10) and dynamics.body_forces (Eq. 18 and the
+// force balance behind Eq. 31). Outputs are written in place, one sample per task of the batch loop.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+
+#include "ops.h"
+#include "recursion.h"
+
+namespace tcm {
+
+namespace {
+
+template <typename T>
+void forward_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
+                    int64_t ba_stride, T* R, T* p, T* Rr, T* pr, T* v, T* a, T* vp, T* ap, T* f, T* fj) {
+  const int64_t nb = m.nb, nv = m.nv;
+  at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
+    for (int64_t n = begin; n < end; ++n) {
+      const T *qn = q + n * nv, *qdn = qd + n * nv, *qddn = qdd + n * nv, *ban = ba + n * ba_stride;
+      T *Rn = R + n * nb * 9, *pn = p + n * nb * 3, *Rrn = Rr + n * nb * 9, *prn = pr + n * nb * 3;
+      T *vn = v + n * nb * 6, *an = a + n * nb * 6, *vpn = vp + n * nb * 6, *apn = ap + n * nb * 6;
+      for (int64_t b = 0; b < nb; ++b) {
+        const int64_t s = m.q_start[b], par = m.parent[b];
+        T *Rb = Rn + 9 * b, *pb = pn + 3 * b, *Rrb = Rrn + 9 * b, *prb = prn + 3 * b;
+        joint_transform(m, b, qn + s, Rrb, prb);
+        if (par < 0) {
+          sm::copy9(Rrb, Rb);
+          sm::copy3(prb, pb);
+          body_motion(m, b, Rrb, prb, static_cast<const T*>(nullptr), ban, qdn + s, qddn + s, vpn + 6 * b,
+                      apn + 6 * b, vn + 6 * b, an + 6 * b);
+        } else {
+          T t[3];
+          sm::mm3(Rn + 9 * par, Rrb, Rb);
+          sm::mv3(Rn + 9 * par, prb, t);
+          for (int i = 0; i < 3; ++i) pb[i] = pn[3 * par + i] + t[i];
+          body_motion(m, b, Rrb, prb, vn + 6 * par, an + 6 * par, qdn + s, qddn + s, vpn + 6 * b,
+                      apn + 6 * b, vn + 6 * b, an + 6 * b);
+        }
+      }
+      if (f == nullptr) continue;
+      T *fn = f + n * nb * 6, *fjn = fj + n * nb * 6;
+      for (int64_t b = 0; b < nb; ++b) {
+        body_force(m, b, vn + 6 * b, an + 6 * b, fn + 6 * b);
+        sm::copy6(fn + 6 * b, fjn + 6 * b);
+      }
+      for (int64_t b = nb - 1; b > 0; --b) {  // children before parents (dynamics.body_forces)
+        const int64_t par = m.parent[b];
+        if (par >= 0) sm::add_transform_force(Rrn + 9 * b, prn + 3 * b, fjn + 6 * b, fjn + 6 * par);
+      }
+    }
+  });
+}
+
+}  // namespace
+
+std::vector<at::Tensor> forward(const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q_,
+                                const at::Tensor& qd_, const at::Tensor& qdd_, const at::Tensor& base_acc_,
+                                bool with_forces) {
+  const char* fn = "torch_cmtm._C.forward";
+  const int64_t N = check_q(ints, reals, q_, fn);
+  const int64_t nv = q_.size(1), nb = ints.data_ptr<int64_t>()[0];
+  at::Tensor q = q_.contiguous();
+  at::Tensor qd = check_joint_input(qd_, fn, "qd", N, nv, reals);
+  at::Tensor qdd = check_joint_input(qdd_, fn, "qdd", N, nv, reals);
+  int64_t bas = 0;
+  at::Tensor ba = check_base_acc(base_acc_, fn, N, reals, &bas);
+  auto opt = q.options();
+  at::Tensor R = at::empty({N, nb, 3, 3}, opt), p = at::empty({N, nb, 3}, opt);
+  at::Tensor Rr = at::empty({N, nb, 3, 3}, opt), pr = at::empty({N, nb, 3}, opt);
+  at::Tensor v = at::empty({N, nb, 6}, opt), a = at::empty({N, nb, 6}, opt);
+  at::Tensor vp = at::empty({N, nb, 6}, opt), ap = at::empty({N, nb, 6}, opt);
+  at::Tensor f, fj;
+  if (with_forces) {
+    f = at::empty({N, nb, 6}, opt);
+    fj = at::empty({N, nb, 6}, opt);
+  }
+  AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "torch_cmtm_forward", [&] {
+    const auto m = view_model<scalar_t>(ints, reals);
+    forward_kernel<scalar_t>(m, N, q.data_ptr<scalar_t>(), qd.data_ptr<scalar_t>(), qdd.data_ptr<scalar_t>(),
+                             ba.data_ptr<scalar_t>(), bas, R.data_ptr<scalar_t>(), p.data_ptr<scalar_t>(),
+                             Rr.data_ptr<scalar_t>(), pr.data_ptr<scalar_t>(), v.data_ptr<scalar_t>(),
+                             a.data_ptr<scalar_t>(), vp.data_ptr<scalar_t>(), ap.data_ptr<scalar_t>(),
+                             with_forces ? f.data_ptr<scalar_t>() : nullptr,
+                             with_forces ? fj.data_ptr<scalar_t>() : nullptr);
+  });
+  std::vector<at::Tensor> out{R, p, Rr, pr, v, a, vp, ap};
+  if (with_forces) {
+    out.push_back(f);
+    out.push_back(fj);
+  }
+  return out;
+}
+
+}  // namespace tcm

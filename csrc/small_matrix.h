@@ -1,0 +1,163 @@
+// Fixed-size 3-vector / 3x3 / 6-vector arithmetic on raw arrays (row-major), the structured forms of
+// torch_cmtm/spatial.py. Everything is inline and allocation-free so the per-body recursions stay in
+// registers / on the stack. Spatial vectors are [linear; angular] (DESIGN.md).
+#pragma once
+
+#include <cmath>
+
+namespace tcm {
+namespace sm {
+
+template <typename T> inline void copy3(const T* a, T* o) { o[0] = a[0]; o[1] = a[1]; o[2] = a[2]; }
+template <typename T> inline void copy6(const T* a, T* o) { for (int i = 0; i < 6; ++i) o[i] = a[i]; }
+template <typename T> inline void copy9(const T* a, T* o) { for (int i = 0; i < 9; ++i) o[i] = a[i]; }
+template <typename T> inline void zero6(T* o) { for (int i = 0; i < 6; ++i) o[i] = T(0); }
+
+// o = a x b (o may not alias a or b)
+template <typename T> inline void cross(const T* a, const T* b, T* o) {
+  o[0] = a[1] * b[2] - a[2] * b[1];
+  o[1] = a[2] * b[0] - a[0] * b[2];
+  o[2] = a[0] * b[1] - a[1] * b[0];
+}
+template <typename T> inline T dot3(const T* a, const T* b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+
+// o = A x
+template <typename T> inline void mv3(const T* A, const T* x, T* o) {
+  o[0] = A[0] * x[0] + A[1] * x[1] + A[2] * x[2];
+  o[1] = A[3] * x[0] + A[4] * x[1] + A[5] * x[2];
+  o[2] = A[6] * x[0] + A[7] * x[1] + A[8] * x[2];
+}
+// o = A^T x
+template <typename T> inline void mtv3(const T* A, const T* x, T* o) {
+  o[0] = A[0] * x[0] + A[3] * x[1] + A[6] * x[2];
+  o[1] = A[1] * x[0] + A[4] * x[1] + A[7] * x[2];
+  o[2] = A[2] * x[0] + A[5] * x[1] + A[8] * x[2];
+}
+// O = A B
+template <typename T> inline void mm3(const T* A, const T* B, T* O) {
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) O[3 * i + j] = A[3 * i] * B[j] + A[3 * i + 1] * B[3 + j] + A[3 * i + 2] * B[6 + j];
+}
+// o = M x for a 6x6 row-major M
+template <typename T> inline void mv6(const T* M, const T* x, T* o) {
+  for (int i = 0; i < 6; ++i) {
+    const T* r = M + 6 * i;
+    o[i] = r[0] * x[0] + r[1] * x[1] + r[2] * x[2] + r[3] * x[3] + r[4] * x[4] + r[5] * x[5];
+  }
+}
+
+// Threshold of so3._angle_coeffs: theta^2 below it uses the Taylor branch.
+template <typename T> inline T small_angle_t2();
+template <> inline double small_angle_t2<double>() { return 1e-8; }
+template <> inline float small_angle_t2<float>() { return 1e-4f; }
+
+// Rodrigues R = E + a [r x] + b [r x]^2, a = sin t / t, b = (1 - cos t) / t^2 (so3.exp, same branches).
+template <typename T> inline void so3_exp(const T* r, T* R) {
+  const T t2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+  T a, b;
+  if (t2 < small_angle_t2<T>()) {
+    a = T(1) - t2 / T(6) + t2 * t2 / T(120);
+    b = T(0.5) - t2 / T(24) + t2 * t2 / T(720);
+  } else {
+    const T t = std::sqrt(t2);
+    a = std::sin(t) / t;
+    b = (T(1) - std::cos(t)) / (t * t);
+  }
+  // [r x]^2 = r r^T - t2 E
+  const T x = r[0], y = r[1], z = r[2];
+  R[0] = T(1) + b * (x * x - t2);
+  R[1] = -a * z + b * (x * y);
+  R[2] = a * y + b * (x * z);
+  R[3] = a * z + b * (x * y);
+  R[4] = T(1) + b * (y * y - t2);
+  R[5] = -a * x + b * (y * z);
+  R[6] = -a * y + b * (x * z);
+  R[7] = a * x + b * (y * z);
+  R[8] = T(1) + b * (z * z - t2);
+}
+
+// sin and cos of one angle in one libm call where glibc has it.
+inline void sin_cos(double x, double* s, double* c) {
+#if defined(__GLIBC__) && defined(_GNU_SOURCE)
+  ::sincos(x, s, c);
+#else
+  *s = std::sin(x); *c = std::cos(x);
+#endif
+}
+inline void sin_cos(float x, float* s, float* c) {
+#if defined(__GLIBC__) && defined(_GNU_SOURCE)
+  ::sincosf(x, s, c);
+#else
+  *s = std::sin(x); *c = std::cos(x);
+#endif
+}
+
+// exp(q [u x]) for a unit axis u: E + sin q [u x] + (1 - cos q) [u x]^2 with [u x]^2 = u u^T - E.
+// Equal to so3_exp(q u) (which it replaces for revolute joints) up to rounding.
+template <typename T> inline void so3_exp_axis(const T* u, T q, T* R) {
+  T s, c;
+  sin_cos(q, &s, &c);
+  const T b = T(1) - c, x = u[0], y = u[1], z = u[2];
+  const T bx = b * x, by = b * y, bz = b * z;
+  R[0] = c + bx * x;
+  R[1] = bx * y - s * z;
+  R[2] = bx * z + s * y;
+  R[3] = bx * y + s * z;
+  R[4] = c + by * y;
+  R[5] = by * z - s * x;
+  R[6] = bx * z - s * y;
+  R[7] = by * z + s * x;
+  R[8] = c + bz * z;
+}
+
+// A(p, R)^-1 v: parent-frame twist to child frame  [R^T (v - p x w); R^T w]
+template <typename T> inline void inv_transform_motion(const T* R, const T* p, const T* v, T* o) {
+  T c[3], d[3];
+  cross(p, v + 3, c);
+  d[0] = v[0] - c[0]; d[1] = v[1] - c[1]; d[2] = v[2] - c[2];
+  mtv3(R, d, o);
+  mtv3(R, v + 3, o + 3);
+}
+// A(p, R) v: child-frame twist to parent frame  [R v + p x R w; R w]
+template <typename T> inline void transform_motion(const T* R, const T* p, const T* v, T* o) {
+  T w[3], c[3];
+  mv3(R, v + 3, w);
+  mv3(R, v, o);
+  cross(p, w, c);
+  o[0] += c[0]; o[1] += c[1]; o[2] += c[2];
+  copy3(w, o + 3);
+}
+// A(p, R)^-T h: child-frame wrench to parent frame  [R f; p x R f + R n]
+template <typename T> inline void transform_force(const T* R, const T* p, const T* h, T* o) {
+  T f[3], c[3], n[3];
+  mv3(R, h, f);
+  cross(p, f, c);
+  mv3(R, h + 3, n);
+  copy3(f, o);
+  o[3] = c[0] + n[0]; o[4] = c[1] + n[1]; o[5] = c[2] + n[2];
+}
+// o += A(p, R)^-T h
+template <typename T> inline void add_transform_force(const T* R, const T* p, const T* h, T* o) {
+  T t[6];
+  transform_force(R, p, h, t);
+  for (int i = 0; i < 6; ++i) o[i] += t[i];
+}
+// [v .] u = [w x u_l + v x u_a; w x u_a]  (Eq. 8)
+template <typename T> inline void cross_motion(const T* v, const T* u, T* o) {
+  T c1[3], c2[3];
+  cross(v + 3, u, c1);
+  cross(v, u + 3, c2);
+  o[0] = c1[0] + c2[0]; o[1] = c1[1] + c2[1]; o[2] = c1[2] + c2[2];
+  cross(v + 3, u + 3, o + 3);
+}
+// [v .]^T h = [f x w; f x v + n x w]  (Eq. 35)
+template <typename T> inline void cross_force_dual(const T* v, const T* h, T* o) {
+  T c1[3], c2[3];
+  cross(h, v + 3, o);
+  cross(h, v, c1);
+  cross(h + 3, v + 3, c2);
+  o[3] = c1[0] + c2[0]; o[4] = c1[1] + c2[1]; o[5] = c1[2] + c2[2];
+}
+
+}  // namespace sm
+}  // namespace tcm

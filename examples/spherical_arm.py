@@ -1,0 +1,451 @@
+#!/usr/bin/env python
+"""Dynamic collision-free motion of a redundant arm of five spherical joints (seed paper, section 3.1).
+
+Five ball joints in series (links 0.2 m, 3 kg, CoM 0.1 m along z, I_c = diag(11.2, 11.2, 2.4)e-3), no
+gravity. The end effector (tip of link 5) starts at rest at [0 0 1] (t = 0), passes [0 1 0] (t = 1 s)
+and stops at [1 0 0] (t = 2 s) with zero joint velocities and accelerations. Six square hollow
+obstacles (four cylinders, diameter 0.1 m, length 0.4 m, centre lines forming a 0.4 m square) sit at
+0.4 m and 0.8 m along x, y and z, each in the plane perpendicular to its axis. Constraints:
+|tau| < 0.1 Nm on the base joint, < 20 on the others; every joint centre 2..5 at least 0.15 m from every
+cylinder's centre line; joint centres pairwise at least 0.1 m apart. Rotation vectors are B-splines
+(degree 5, boundary values and zero end derivatives by construction, section 2.1); the penalty method
+with quasi-Newton (L-BFGS) solves it, several starts as one batch, gradients by autograd through
+torch_cmtm's CMTM kinematics (Eq. 10) and inverse dynamics (Eqs. 18, 31, 36).
+
+The problem has a topological twist (DESIGN.md): no 0.2 m link can cross a hoop's centre line, so the
+initial trajectory is built with the right topology: fold the arm in an accordion so that the outer
+joints slide back along the hoop axis through the holes, turn the folded arm (all joints then lie
+within 0.297 m of the origin, where no obstacle reaches), unfold along the next axis. The optimiser
+then makes the base torque tiny (a falling-cat reorientation, the arm's angular momentum about the
+origin is the integral of the base torque).
+
+    python examples/spherical_arm.py --out traj.npz --fig-dir figs
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+import torch_cmtm as tc  # noqa: E402
+from torch_cmtm import so3  # noqa: E402
+from torch_cmtm.algorithms.kinematics import body_states  # noqa: E402
+from torch_cmtm.optim import augmented_lagrangian, penalty_method  # noqa: E402
+from torch_cmtm.trajectory import BSpline, JointTrajectory  # noqa: E402
+
+MJCF_PATH = os.path.join(ROOT, "models", "spherical_arm.xml")
+T_END = 2.0
+LINK = 0.2
+EE_OFFSET = (0.0, 0.0, 0.2)
+TARGETS = ((0.0, (0.0, 0.0, 1.0)), (1.0, (0.0, 1.0, 0.0)), (2.0, (1.0, 0.0, 0.0)))
+TAU_BASE, TAU_OTHER = 0.1, 20.0
+CLEARANCE, SELF_DIST = 0.15, 0.1
+VIA_TOL = 1e-3  # m: the via point is met to 1 mm
+
+
+# ------------------------------------------------------------------------------------------------------
+# model, obstacles, geometry
+def build_model(dtype=torch.float64) -> tc.Model:
+    """``models/spherical_arm.xml`` through ``load_mjcf`` when present, else the same arm by the builder."""
+    if os.path.exists(MJCF_PATH):
+        try:
+            from torch_cmtm.loaders.mjcf import load_mjcf
+            return load_mjcf(MJCF_PATH).to(dtype)
+        except ImportError:
+            pass
+    b = tc.ModelBuilder(gravity=(0.0, 0.0, 0.0), name="spherical_arm")
+    b.add_link("world")
+    prev = "world"
+    for k in range(1, 6):
+        b.add_link(f"link{k}", mass=3.0, com=(0, 0, 0.1), inertia=np.diag([11.2, 11.2, 2.4]) * 1e-3)
+        b.add_joint(f"joint{k}", "spherical", prev, f"link{k}", xyz=(0, 0, LINK if k > 1 else 0.0))
+        prev = f"link{k}"
+    return b.build(dtype=dtype)
+
+
+def hoop_segments() -> np.ndarray:
+    """The 24 cylinder centre lines (24, 2, 3): for each axis a and centre c in (0.4, 0.8), a 0.4 m
+    square in the plane x_a = c, each side a segment of length 0.4 m."""
+    segs = []
+    for a in range(3):
+        u, v = [i for i in range(3) if i != a]
+        for c in (0.4, 0.8):
+            for side in (-0.2, 0.2):
+                for (fix, run) in ((u, v), (v, u)):
+                    p0, p1 = np.zeros(3), np.zeros(3)
+                    p0[a] = p1[a] = c
+                    p0[fix] = p1[fix] = side
+                    p0[run], p1[run] = -0.2, 0.2
+                    segs.append((p0, p1))
+    return np.array(segs)
+
+
+def arm_points(model: tc.Model, q: torch.Tensor):
+    """Joint centres 1..5 (..., 5, 3) and end effector (..., 3) in the world, by the CMTM recursion.
+
+    (Uses the body recursion of ``torch_cmtm.algorithms.kinematics``: the joint centre of link k is the
+    origin of body k.)"""
+    z = torch.zeros_like(q)
+    bs = body_states(model, q, z, z, q.new_zeros(q.shape[:-1] + (6,)))
+    P = bs.p[..., 1:6, :]
+    off = torch.tensor(EE_OFFSET, dtype=q.dtype, device=q.device)
+    ee = P[..., 4, :] + (bs.R[..., 5, :, :] @ off)
+    return P, ee
+
+
+def segment_distance(P: torch.Tensor, A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """Distance from points P (..., K, 3) to segments [A, B] (S, 3): (..., K, S)."""
+    d = B - A
+    rel = P[..., :, None, :] - A
+    s = ((rel * d).sum(-1) / (d * d).sum(-1)).clamp(0.0, 1.0)
+    return (rel - s[..., None] * d).norm(dim=-1)
+
+
+def pair_distances(P: torch.Tensor) -> torch.Tensor:
+    """Pairwise distances of the 5 joint centres, i < j: (..., 10)."""
+    i, j = torch.triu_indices(5, 5, 1)
+    return (P[..., i, :] - P[..., j, :]).norm(dim=-1)
+
+
+# ------------------------------------------------------------------------------------------------------
+# initial trajectory with the right topology
+def _smooth(u):
+    u = np.clip(u, 0.0, 1.0)
+    return u ** 3 * (10 - 15 * u + 6 * u * u)
+
+
+def _rot(axis, ang):
+    r = np.zeros(3)
+    r["xyz".index(axis)] = ang
+    return so3.exp(torch.tensor(r)).numpy()
+
+
+def _log(R):
+    return so3.log(torch.as_tensor(R)).numpy()
+
+
+def _rot_axis(axis, ang):
+    return so3.exp(torch.tensor(np.asarray(axis, dtype=np.float64) * ang)).numpy()
+
+
+def initial_path(t: np.ndarray, fold: float = math.radians(72.0), sign: float = 1.0,
+                 windows=((0.0, 0.3), (0.12, 0.4), (0.3, 0.7))) -> np.ndarray:
+    """Rotation vectors (T, 15) of the topologically right path.
+
+    In each second the arm folds as an accordion (world orientations of links 1..5: ``Ry(-b)``,
+    ``Ry(b)``, ``Ra(c)``, ``Ra(-c)``, identity, in the arm's frame at the start of the second, with ``a``
+    the diagonal axis (-1, 1, 0)/sqrt2), so joints 3 and 5 stay on the hoop axis and slide back through
+    the holes while joint 4 leaves towards the hoop's corner, where the hole is widest; then the folded
+    arm turns rigidly (base joint only) onto the next axis, and unfolds (the fold mirrored in time).
+    ``windows``: (start, end) of the b fold, the c fold and the turn within each second; ``sign``
+    mirrors the fold.
+    """
+    (b0, b1), (c0, c1), (r0, r1) = windows
+    a = np.array([-1.0, 1.0, 0.0]) / math.sqrt(2.0)
+    y = np.array([0.0, 1.0, 0.0])
+    q = np.zeros((len(t), 15))
+    bases = (np.eye(3), _rot("x", -math.pi / 2))
+    for i, ti in enumerate(t):
+        ph = 0 if ti < 1.0 else 1
+        u = ti - ph
+        uu = 1.0 - u if u > 0.5 else u
+        b = sign * fold * _smooth((uu - b0) / (b1 - b0))
+        c = sign * fold * _smooth((uu - c0) / (c1 - c0))
+        s = _smooth((u - r0) / (r1 - r0)) * (-math.pi / 2)
+        turn = _rot("x", s) if ph == 0 else _rot("z", s)
+        Rw = [_rot_axis(y, -b), _rot_axis(y, b), _rot_axis(a, c), _rot_axis(a, -c), np.eye(3)]
+        q[i, 0:3] = _log(turn @ bases[ph] @ Rw[0])
+        for k in range(1, 5):
+            q[i, 3 * k:3 * k + 3] = _log(Rw[k - 1].T @ Rw[k])
+    return q
+
+
+def end_configuration() -> np.ndarray:
+    q = np.zeros(15)
+    q[:3] = _log(_rot("z", -math.pi / 2) @ _rot("x", -math.pi / 2))
+    return q
+
+
+# ------------------------------------------------------------------------------------------------------
+class ArmProblem:
+    """The section-3.1 problem on a time grid: B-spline of rotation vectors, constraint evaluation."""
+
+    def __init__(self, model, n_ctrl=48, n_samples=201, batch=1, margins=(0.03, 0.003, 0.01), dtype=torch.float64,
+                 starts=None):
+        self.model = model
+        self.dtype = dtype
+        q_end = torch.tensor(end_configuration(), dtype=dtype)
+        self.spline = BSpline(15, n_ctrl, degree=5, t_span=(0.0, T_END), batch_shape=(batch,),
+                              start=torch.zeros(15, dtype=dtype), end=q_end, start_zero_derivs=2,
+                              end_zero_derivs=2, dtype=dtype)
+        self.traj = JointTrajectory(model, self.spline)
+        self.set_grid(n_samples)
+        self.segs = torch.tensor(hoop_segments(), dtype=dtype)
+        self.m_tau, self.m_clear, self.m_self = margins
+        tfit = np.linspace(0.0, T_END, 801)
+        starts = starts if starts is not None else [dict()]
+        Y = np.stack([initial_path(tfit, **starts[i % len(starts)]) for i in range(batch)])
+        self.spline.fit_(torch.tensor(tfit, dtype=dtype), torch.tensor(Y, dtype=dtype))
+
+    def set_grid(self, n_samples):
+        if (n_samples - 1) % 2:
+            raise ValueError("n_samples must be odd so that t = 1 s is a sample")
+        self.t = torch.linspace(0.0, T_END, n_samples, dtype=self.dtype)
+        self.i_via = (n_samples - 1) // 2
+
+    def evaluate(self, t=None):
+        """Per sample: q, qd, qdd, tau, joint centres, ee, obstacle and pair distances."""
+        t = self.t if t is None else t
+        q, qd, qdd = self.traj(t)
+        tau = tc.inverse_dynamics(self.model, q, qd, qdd)
+        P, ee = arm_points(self.model, q)
+        dobs = segment_distance(P[..., 1:, :], self.segs[:, 0], self.segs[:, 1])  # joints 2..5
+        dself = pair_distances(P)
+        return dict(q=q, qd=qd, qdd=qdd, tau=tau, P=P, ee=ee, dobs=dobs, dself=dself)
+
+    def fun(self):
+        """(cost, constraints) for :mod:`torch_cmtm.optim`: each g scaled by its limit, feasible iff <= 0;
+        limits tightened by the margins so the true ones hold strictly and between samples."""
+        e = self.evaluate()
+        B = e["q"].shape[0]
+        target = torch.tensor(TARGETS[1][1], dtype=self.dtype)
+        via = (e["ee"][:, self.i_via] - target).norm(dim=-1, keepdim=True)
+        tau = e["tau"]
+        g = {
+            "via": via / (0.5 * VIA_TOL) - 1.0,
+            "tau_base": tau[..., :3].abs().reshape(B, -1) / (TAU_BASE * (1 - self.m_tau)) - 1.0,
+            "tau_joints": tau[..., 3:].abs().reshape(B, -1) / (TAU_OTHER * (1 - self.m_tau)) - 1.0,
+            "obstacle": 1.0 - e["dobs"].reshape(B, -1) / (CLEARANCE * (1 + self.m_clear)),
+            "self": 1.0 - e["dself"].reshape(B, -1) / (SELF_DIST * (1 + self.m_self)),
+        }
+        cost = 1e-4 * e["qdd"].square().mean((-1, -2))
+        return cost, g
+
+
+def constraint_report(model, t, q, qd, qdd, tau=None):
+    """Worst value of every constraint against its limit, recomputed from samples (numpy in, dict out)."""
+    dt = torch.float64
+    q, qd, qdd = (torch.as_tensor(x, dtype=dt) for x in (q, qd, qdd))
+    if tau is None:
+        tau = tc.inverse_dynamics(model, q, qd, qdd)
+    tau = torch.as_tensor(tau, dtype=dt)
+    P, ee = arm_points(model, q)
+    segs = torch.tensor(hoop_segments(), dtype=dt)
+    dobs = segment_distance(P[..., 1:, :], segs[:, 0], segs[:, 1])
+    dself = pair_distances(P)
+    t = np.asarray(t)
+    rows = {}
+    for (tk, target) in TARGETS:
+        i = int(np.argmin(np.abs(t - tk)))
+        rows[f"ee error at t={tk:g} s [m]"] = (float((ee[i] - torch.tensor(target, dtype=dt)).norm()), VIA_TOL, "<=")
+    rows["max |tau| base joint [Nm]"] = (float(tau[:, :3].abs().max()), TAU_BASE, "<")
+    rows["max |tau| joints 2-5 [Nm]"] = (float(tau[:, 3:].abs().max()), TAU_OTHER, "<")
+    rows["min joint-obstacle distance [m]"] = (float(dobs.min()), CLEARANCE, ">=")
+    rows["min joint-joint distance [m]"] = (float(dself.min()), SELF_DIST, ">=")
+    rows["|qd| at t=2 s [rad/s]"] = (float(torch.as_tensor(qd)[-1].abs().max()), 1e-9, "<=")
+    rows["|qdd| at t=2 s [rad/s^2]"] = (float(torch.as_tensor(qdd)[-1].abs().max()), 1e-9, "<=")
+    ok = {}
+    for k, (v, lim, op) in rows.items():
+        ok[k] = (v < lim) if op == "<" else (v <= lim) if op == "<=" else (v >= lim)
+    return rows, ok
+
+
+def print_table(rows, ok):
+    print(f"{'constraint':38s} {'worst':>12s}   {'limit':>10s}  ok")
+    for k, (v, lim, op) in rows.items():
+        print(f"{k:38s} {v:12.6g} {op:>2s} {lim:10.4g}  {'yes' if ok[k] else 'NO'}")
+
+
+# ------------------------------------------------------------------------------------------------------
+# validation in MuJoCo: replay the torques open loop
+def mujoco_replay(problem: ArmProblem, b: int, dt: float = 2e-4):
+    """Integrate MuJoCo (RK4, no contacts) from the same initial state under the optimised torques
+    (evaluated by torch_cmtm at each step's midpoint); returns times, ee deviation (m) along the path."""
+    import mujoco
+    mj = mujoco.MjModel.from_xml_path(MJCF_PATH)
+    mj.opt.timestep = dt
+    mj.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    mj.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    mj.opt.gravity[:] = 0
+    d = mujoco.MjData(mj)
+    n = int(round(T_END / dt))
+    tm = torch.tensor((np.arange(n) + 0.5) * dt, dtype=problem.dtype)
+    with torch.no_grad():
+        q, qd, qdd = problem.traj(tm)
+        tau = tc.inverse_dynamics(problem.model, q[b], qd[b], qdd[b]).numpy()
+        tk = torch.tensor(np.arange(n + 1) * dt, dtype=problem.dtype).clamp(max=T_END)
+        _, ee_ref = arm_points(problem.model, problem.traj(tk)[0][b])
+    ee_ref = ee_ref.numpy()
+    site = mj.site("ee").id
+    mujoco.mj_forward(mj, d)
+    dev = np.zeros(n + 1)
+    dev[0] = np.linalg.norm(d.site_xpos[site] - ee_ref[0])
+    for k in range(n):
+        d.qfrc_applied[:] = tau[k]
+        mujoco.mj_step(mj, d)
+        dev[k + 1] = np.linalg.norm(d.site_xpos[site] - ee_ref[k + 1])
+    return np.arange(n + 1) * dt, dev
+
+
+def mujoco_inverse(t, q, qd, qdd):
+    """Joint torques by MuJoCo's mj_inverse at each sample (ball joints: qpos quaternions)."""
+    import mujoco
+    mj = mujoco.MjModel.from_xml_path(MJCF_PATH)
+    mj.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    mj.opt.gravity[:] = 0
+    d = mujoco.MjData(mj)
+    quats = so3.rotvec_to_quat(torch.as_tensor(q).reshape(-1, 5, 3)).numpy().reshape(len(t), 20)
+    out = np.zeros((len(t), 15))
+    for i in range(len(t)):
+        d.qpos[:] = quats[i]
+        d.qvel[:] = qd[i]
+        d.qacc[:] = qdd[i]
+        mujoco.mj_inverse(mj, d)
+        out[i] = d.qfrc_inverse
+    return out
+
+
+# ------------------------------------------------------------------------------------------------------
+def fd_gradient_timing(problem: ArmProblem, eps=1e-6):
+    """Time one gradient of the penalised objective by autograd and by central finite differences."""
+    params = [problem.spline.free]
+
+    def merit():
+        c, g = problem.fun()
+        return (c + sum(torch.relu(v).square().sum(-1) for v in g.values())).sum()
+
+    t0 = time.perf_counter()
+    problem.spline.free.grad = None
+    merit().backward()
+    g_ad = problem.spline.free.grad.clone()
+    t_ad = time.perf_counter() - t0
+    x = problem.spline.free
+    g_fd = torch.zeros_like(x)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        flat, gflat = x.view(-1), g_fd.view(-1)
+        for i in range(flat.numel()):
+            old = float(flat[i])
+            flat[i] = old + eps
+            fp = float(merit())
+            flat[i] = old - eps
+            fm = float(merit())
+            flat[i] = old
+            gflat[i] = (fp - fm) / (2 * eps)
+    t_fd = time.perf_counter() - t0
+    rel = float((g_fd - g_ad).norm() / g_ad.norm().clamp(min=1e-300))
+    return t_ad, t_fd, rel, flat.numel()
+
+
+def save_figures(fig_dir, t, q, tau, model, P_all):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    os.makedirs(fig_dir, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for k, nm in enumerate("xyz"):
+        ax.plot(t, tau[:, k], label=f"tau_1{nm}")
+    for s in (-TAU_BASE, TAU_BASE):
+        ax.axhline(s, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("t [s]"); ax.set_ylabel("base joint torque [Nm]"); ax.legend(); ax.grid(alpha=0.3)
+    ax.set_title("Base spherical joint torque (cf. Fig. 3)")
+    fig.tight_layout(); fig.savefig(os.path.join(fig_dir, "base_torque.png"), dpi=120); plt.close(fig)
+
+    segs = hoop_segments()
+    times = np.linspace(0, T_END, 9)
+    fig = plt.figure(figsize=(12, 6))
+    for n, tk in enumerate(times):
+        i = int(np.argmin(np.abs(t - tk)))
+        ax = fig.add_subplot(2, 5, n + 1, projection="3d")
+        for s in segs:
+            ax.plot(*s.T, color="0.6", lw=3)
+        pts = np.vstack([P_all[i], P_all[i, -1:] * 0 + P_all[i, -1] + (P_all[i, -1] - P_all[i, -2])])
+        ax.plot(*pts.T, "-o", color="C3", ms=3, lw=2)
+        ax.set_xlim(-0.3, 1); ax.set_ylim(-0.3, 1); ax.set_zlim(-0.3, 1)
+        ax.set_title(f"t = {t[i]:.2f} s", fontsize=8); ax.set_xticks([]); ax.set_yticks([]); ax.set_zticks([])
+    fig.suptitle("Snapshots among the hoops (cf. Fig. 2)")
+    fig.tight_layout(); fig.savefig(os.path.join(fig_dir, "snapshots.png"), dpi=110); plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------------------
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default=None, help="save t, q, qd, qdd, tau (401 samples) to this .npz")
+    ap.add_argument("--fig-dir", default=None, help="save figures here")
+    ap.add_argument("--method", choices=("penalty", "al"), default="penalty")
+    ap.add_argument("--iters", type=int, default=200, help="L-BFGS iterations per outer iteration")
+    ap.add_argument("--outer", type=int, default=12, help="max outer (penalty update) iterations")
+    ap.add_argument("--starts", type=int, default=2, help="starts solved as one batch")
+    ap.add_argument("--samples", type=int, default=201, help="time samples used by the optimiser (odd)")
+    ap.add_argument("--n-ctrl", type=int, default=48)
+    ap.add_argument("--quick", action="store_true", help="short run for tests")
+    ap.add_argument("--fd-gradient", action="store_true", help="time an FD gradient against autograd")
+    ap.add_argument("--no-mujoco", action="store_true")
+    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    if args.quick:
+        args.starts = min(args.starts, 1)
+
+    model = build_model()
+    start_opts = [dict(), dict(windows=((0.0, 0.35), (0.2, 0.45), (0.35, 0.65))), dict(fold=math.radians(75)),
+                  dict(windows=((0.0, 0.3), (0.15, 0.4), (0.25, 0.75)))]
+    prob = ArmProblem(model, n_ctrl=args.n_ctrl, n_samples=args.samples, batch=args.starts, starts=start_opts)
+
+    t0 = time.perf_counter()
+    solver = penalty_method if args.method == "penalty" else augmented_lagrangian
+    w0 = dict(via=1e2, tau_base=1e-2, tau_joints=1.0, obstacle=1e4, self=1e4)
+    kw = dict(weight0=w0) if args.method == "penalty" else dict(rho0=w0)
+    res = solver(prob.fun, [prob.spline.free], batch_shape=(args.starts,), tol=1e-3, max_outer=args.outer,
+                 inner_iters=args.iters, progress=not args.no_progress, **kw)
+    solve_time = time.perf_counter() - t0
+    print(f"solve: {solve_time:.1f} s, {res.n_outer} outer iterations, {res.n_evals} evaluations, "
+          f"converged {res.converged.tolist()}, worst scaled violation {res.violation.tolist()}")
+    for h_i, h in enumerate(res.history):
+        print(f"  outer {h_i}: cost {h['cost'].tolist()}  violation {h['violation'].tolist()}")
+    best = int(torch.argmin(torch.where(res.converged, res.cost, res.cost + 1e6 + res.violation)))
+
+    t_out = torch.linspace(0.0, T_END, 401, dtype=prob.dtype)
+    with torch.no_grad():
+        q, qd, qdd = (x[best].numpy() for x in prob.traj(t_out))
+        tau = tc.inverse_dynamics(model, *(torch.tensor(x) for x in (q, qd, qdd))).numpy()
+        P_all = arm_points(model, torch.tensor(q))[0].numpy()
+    rows, ok = constraint_report(model, t_out.numpy(), q, qd, qdd, tau)
+    print(f"\nstart {best} on 401 samples:")
+    print_table(rows, ok)
+    print(f"solve time {solve_time:.1f} s; all constraints met: {all(ok.values())}")
+    if args.out:
+        np.savez(args.out, t=t_out.numpy(), q=q, qd=qd, qdd=qdd, tau=tau, solve_time=solve_time,
+                 n_outer=res.n_outer, feasible=all(ok.values()))
+        print(f"saved {args.out}")
+    if args.fig_dir:
+        save_figures(args.fig_dir, t_out.numpy(), q, tau, model, P_all)
+        print(f"figures in {args.fig_dir}")
+    if not args.no_mujoco and os.path.exists(MJCF_PATH):
+        tm, dev = mujoco_replay(prob, best)
+        tau_mj = mujoco_inverse(t_out.numpy(), q, qd, qdd)
+        print(f"MuJoCo mj_inverse vs torch_cmtm torques: max |diff| {np.abs(tau_mj - tau).max():.2e} Nm")
+        for tk in (0.5, 1.0, 1.5, 2.0):
+            print(f"MuJoCo open-loop replay (RK4, dt 2e-4): ee deviation at t={tk:.1f} s: "
+                  f"{dev[int(round(tk / (tm[1] - tm[0])))]:.2e} m")
+    if args.fd_gradient:
+        prob.set_grid(args.samples)
+        t_ad, t_fd, rel, n = fd_gradient_timing(prob)
+        print(f"gradient over {n} parameters: autograd {t_ad * 1e3:.1f} ms, central FD {t_fd:.2f} s "
+              f"({t_fd / t_ad:.0f}x), relative difference {rel:.2e}")
+    return 0 if all(ok.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,292 @@
+"""MJCF loader against MuJoCo (mj_kinematics, mj_objectVelocity/Acceleration, mj_inverse) and Pinocchio.
+
+Oracles: MuJoCo's own compiled model and its recursions; Pinocchio's ``buildModelFromMJCF`` + ``rnea``
+for the spherical arm of the seed paper (section 3.1). float64, tolerance 1e-10 relative to the torque
+scale (1e-12 for poses).
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import torch_cmtm as tc
+from torch_cmtm.loaders.mjcf import MujocoStateMap, load_mjcf
+from torch_cmtm.model import ModelError
+
+mujoco = pytest.importorskip("mujoco")
+sys.path.insert(0, os.path.dirname(__file__))
+from mjcf_gen import random_mjcf_tree  # noqa: E402
+
+torch.set_num_threads(1)
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ARM = os.path.join(ROOT, "models", "spherical_arm.xml")
+N_STATES = 20
+# (seed, n_bodies, floating, joint_types)
+TREES = [(s, 6 + s % 7, False, ("ball", "hinge", "slide")) for s in range(8)] + \
+        [(100 + s, 5 + s % 6, True, ("ball", "hinge", "slide")) for s in range(6)] + \
+        [(200, 9, False, ("hinge",)), (201, 9, True, ("ball",)), (202, 7, True, ("slide", "hinge"))]
+
+
+def _mj(xml_or_path):
+    """Compiled MuJoCo model with constraints disabled, checked to be pure rigid-body dynamics."""
+    m = mujoco.MjModel.from_xml_path(xml_or_path) if not xml_or_path.lstrip().startswith("<") \
+        else mujoco.MjModel.from_xml_string(xml_or_path)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    for name in ("dof_armature", "dof_damping", "dof_frictionloss", "jnt_stiffness"):
+        assert np.all(getattr(m, name) == 0), name
+    assert m.nu == 0 and m.neq == 0 and m.ntendon == 0
+    return m
+
+
+def _states(model, n, seed):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(n, model.nq, generator=g, dtype=torch.float64)
+    for name, t in zip(model.joint_names, model.joint_types):
+        if t in ("spherical", "free"):  # rotation vectors up to and beyond pi
+            s = model.q_slice(name)
+            r = q[:, s][:, -3:]
+            q[:, s.stop - 3:s.stop] = r * 1.5
+    qd = torch.randn(n, model.nv, generator=g, dtype=torch.float64) * 2
+    qdd = torch.randn(n, model.nv, generator=g, dtype=torch.float64) * 3
+    return q, qd, qdd
+
+
+def _mj_inverse(mj, sm, q, qd, qdd, gravity=None):
+    """MuJoCo's inverse dynamics of our states, converted back to our tau."""
+    if gravity is not None:
+        mj.opt.gravity[:] = gravity
+    d = mujoco.MjData(mj)
+    qpos, qvel, qacc = (x.numpy() for x in sm.mujoco_state(q, qd, qdd))
+    out = np.zeros((q.shape[0], mj.nv))
+    for i in range(q.shape[0]):
+        d.qpos[:], d.qvel[:], d.qacc[:] = qpos[i], qvel[i], qacc[i]
+        mujoco.mj_inverse(mj, d)
+        out[i] = d.qfrc_inverse
+    return sm.tau(qpos, out)
+
+
+def _body_name(mj, i):
+    return "world" if i == 0 else (mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}")
+
+
+def _fk(model, q, qd=None, qdd=None):
+    """forward_kinematics one state at a time: batched calls currently fail in the pure-torch path
+    (spatial.inv_transform_motion: linalg.cross does not broadcast link_p (L,3) against (B,L,3))."""
+    per = [tc.forward_kinematics(model, q[k], None if qd is None else qd[k], None if qdd is None else qdd[k])
+           for k in range(q.shape[0])]
+    return tc.FKResult(*(torch.stack(x) for x in zip(*per)))
+
+
+def _check_tau(tau, ref):
+    scale = max(1.0, float(ref.abs().max()))
+    err = float((tau - ref).abs().max())
+    assert err <= 1e-10 * scale, f"max |tau - tau_ref| = {err:.3e} (scale {scale:.3g})"
+    return err
+
+
+# ---------------------------------------------------------------------------------------------- generator
+def test_generator_covers_the_features():
+    """The random trees really contain what the loader must handle (else the oracle tests prove less)."""
+    feats = dict(multi=0, welded=0, anchor=0, ref=0, ball=0, hinge=0, slide=0, free=0, site=0, branch=0)
+    for seed, n, fl, jt in TREES:
+        mj = mujoco.MjModel.from_xml_string(random_mjcf_tree(seed, n, jt, floating=fl))
+        num = mj.body_jntnum[1:]
+        feats["multi"] += int(np.sum(num > 1))
+        feats["welded"] += int(np.sum(num == 0))
+        feats["anchor"] += int(np.sum(np.abs(mj.jnt_pos).sum(1) > 0))
+        feats["ref"] += int(np.sum(mj.qpos0[mj.jnt_qposadr[mj.jnt_type >= 2]] != 0))
+        for k, t in (("free", 0), ("ball", 1), ("slide", 2), ("hinge", 3)):
+            feats[k] += int(np.sum(mj.jnt_type == t))
+        feats["site"] += mj.nsite
+        feats["branch"] += int(len(set(mj.body_parentid[1:])) < mj.nbody - 1)
+        assert np.linalg.norm(mj.opt.gravity) > 1.0
+    assert all(v > 0 for v in feats.values()), feats
+    assert random_mjcf_tree(3, 5) == random_mjcf_tree(3, 5)  # deterministic in the seed
+
+
+# ---------------------------------------------------------------------------------------------- random trees
+@pytest.mark.parametrize("seed,n,floating,jt", TREES)
+def test_inverse_dynamics_random_trees(seed, n, floating, jt):
+    xml = random_mjcf_tree(seed, n, jt, floating=floating)
+    mj = _mj(xml)
+    model = load_mjcf(xml)
+    # quaternions (ball, free) have one coordinate more in MuJoCo than our rotation vectors
+    assert model.nv == mj.nv and model.nq == mj.nq - int(np.sum(mj.jnt_type <= 1))
+    assert np.allclose(model.gravity.numpy(), mj.opt.gravity)
+    sm = MujocoStateMap(model, mj)
+    q, qd, qdd = _states(model, N_STATES, seed)
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), _mj_inverse(mj, sm, q, qd, qdd))
+    # another gravity, passed per call to us and set in MuJoCo
+    g = torch.tensor([1.0, -2.0, 3.0], dtype=torch.float64)
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), _mj_inverse(mj, sm, q, qd, qdd, g.numpy()))
+
+
+@pytest.mark.parametrize("seed,n,floating,jt", TREES[::2])
+def test_kinematics_random_trees(seed, n, floating, jt):
+    """Body and site poses (xpos/xmat), body twists (mj_objectVelocity, local, on mjOBJ_XBODY: the body
+    frame; mjOBJ_BODY would be the inertial frame) and accelerations (mj_objectAcceleration after
+    mj_rnePostConstraint, zero gravity) for every MJCF body."""
+    xml = random_mjcf_tree(seed, n, jt, floating=floating)
+    mj = _mj(xml)
+    mj.opt.gravity[:] = 0
+    model = load_mjcf(xml)
+    sm = MujocoStateMap(model, mj)
+    q, qd, qdd = _states(model, 6, seed + 1)
+    fk = _fk(model, q, qd, qdd)
+    qpos, qvel, qacc = (x.numpy() for x in sm.mujoco_state(q, qd, qdd))
+    d = mujoco.MjData(mj)
+    res = np.zeros(6)
+    for k in range(q.shape[0]):
+        d.qpos[:], d.qvel[:] = qpos[k], qvel[k]
+        mujoco.mj_forward(mj, d)
+        d.qacc[:] = qacc[k]
+        mujoco.mj_rnePostConstraint(mj, d)
+        for i in range(mj.nbody):
+            li = model.link(_body_name(mj, i))
+            np.testing.assert_allclose(fk.p[k, li].numpy(), d.xpos[i], atol=1e-12, rtol=0)
+            np.testing.assert_allclose(fk.R[k, li].numpy(), d.xmat[i].reshape(3, 3), atol=1e-12, rtol=0)
+            mujoco.mj_objectVelocity(mj, d, mujoco.mjtObj.mjOBJ_XBODY, i, res, 1)
+            np.testing.assert_allclose(fk.v[k, li].numpy(), res[3:], atol=1e-11, rtol=0)
+            np.testing.assert_allclose(fk.w[k, li].numpy(), res[:3], atol=1e-11, rtol=0)
+            mujoco.mj_objectAcceleration(mj, d, mujoco.mjtObj.mjOBJ_XBODY, i, res, 1)
+            # MuJoCo gives the classical acceleration R^T p_ddot = dv + w x v
+            cls = fk.dv[k, li] + torch.cross(fk.w[k, li], fk.v[k, li], dim=-1)
+            np.testing.assert_allclose(cls.numpy(), res[3:], atol=1e-10, rtol=0)
+            np.testing.assert_allclose(fk.dw[k, li].numpy(), res[:3], atol=1e-10, rtol=0)
+        for s in range(mj.nsite):
+            li = model.link(mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_SITE, s))
+            np.testing.assert_allclose(fk.p[k, li].numpy(), d.site_xpos[s], atol=1e-12, rtol=0)
+            np.testing.assert_allclose(fk.R[k, li].numpy(), d.site_xmat[s].reshape(3, 3), atol=1e-12, rtol=0)
+
+
+def test_state_map_round_trip_and_float32():
+    xml = random_mjcf_tree(101, 7, floating=True)
+    model, mj = load_mjcf(xml), _mj(xml)
+    sm = MujocoStateMap(model, mj)
+    q, qd, qdd = _states(model, 5, 7)
+    for name, t in zip(model.joint_names, model.joint_types):  # angles < pi: the map is one-to-one
+        if t in ("spherical", "free"):
+            s = model.q_slice(name)
+            r = q[:, s.stop - 3:s.stop]
+            q[:, s.stop - 3:s.stop] = r / torch.clamp(r.norm(dim=-1, keepdim=True) / 3.0, min=1.0)
+    qpos, qvel, qacc = sm.mujoco_state(q, qd, qdd)
+    q2, qd2, qdd2 = sm.velocities(qpos, qvel, qacc)
+    for a, b in ((q, q2), (qd, qd2), (qdd, qdd2)):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    tau = torch.randn(5, model.nv, dtype=torch.float64)
+    torch.testing.assert_close(sm.tau(qpos, sm.qfrc(q, tau)), tau, atol=1e-12, rtol=0)
+    # float32 model and inputs against MuJoCo (float64)
+    m32 = load_mjcf(xml, dtype=torch.float32)
+    assert m32.dtype == torch.float32
+    ref = _mj_inverse(mj, sm, q, qd, qdd)
+    tau32 = tc.inverse_dynamics(m32, q.float(), qd.float(), qdd.float())
+    assert tau32.dtype == torch.float32
+    assert float((tau32.double() - ref).abs().max()) < 1e-4 * max(1.0, float(ref.abs().max()))
+    with pytest.raises(ValueError, match="qpos must have last dimension"):
+        sm.q(torch.zeros(3))
+
+
+# ---------------------------------------------------------------------------------------------- the paper's arm
+def test_spherical_arm_structure():
+    model = load_mjcf(ARM)
+    assert (model.nq, model.nv) == (15, 15)
+    assert model.joint_names == [f"joint{i}" for i in range(1, 6)]
+    assert model.joint_types == ["spherical"] * 5
+    for i in range(1, 6):
+        assert f"link{i}" in model.link_names
+    assert "ee" in model.link_names
+    assert torch.all(model.gravity == 0)
+    # Eq. (16) from the paper's numbers: m = 3, c = (0, 0, 0.1), I_c = diag(11.2, 11.2, 2.4)e-3
+    M = tc.spatial.inertia_matrix(torch.tensor(3.0, dtype=torch.float64),
+                                  torch.tensor([0, 0, 0.1], dtype=torch.float64),
+                                  torch.diag(torch.tensor([11.2e-3, 11.2e-3, 2.4e-3], dtype=torch.float64)))
+    for i in range(1, 6):
+        torch.testing.assert_close(model.M[model.link_body[model.link(f"link{i}")]], M, atol=1e-15, rtol=0)
+    fk = tc.forward_kinematics(model, torch.zeros(15, dtype=torch.float64))
+    for i in range(1, 6):  # joint i at 0.2 (i - 1) m along z, the tip at 1.0 m
+        torch.testing.assert_close(fk.p[model.link(f"link{i}")],
+                                   torch.tensor([0, 0, 0.2 * (i - 1)], dtype=torch.float64), atol=1e-15, rtol=0)
+    torch.testing.assert_close(fk.p[model.link("ee")], torch.tensor([0, 0, 1.0], dtype=torch.float64),
+                               atol=1e-15, rtol=0)
+
+
+def test_spherical_arm_vs_mujoco():
+    model, mj = load_mjcf(ARM), _mj(ARM)
+    sm = MujocoStateMap(model, mj)
+    q, qd, qdd = _states(model, 50, 3)
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), _mj_inverse(mj, sm, q, qd, qdd))
+    g = torch.tensor([0.0, 0.0, -9.81], dtype=torch.float64)
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), _mj_inverse(mj, sm, q, qd, qdd, g.numpy()))
+
+
+def test_spherical_arm_vs_pinocchio():
+    pin = pytest.importorskip("pinocchio")
+    model = load_mjcf(ARM)
+    pm = pin.buildModelFromMJCF(ARM)
+    pd = pm.createData()
+    assert (pm.nq, pm.nv) == (20, 15)
+    q, qd, qdd = _states(model, 30, 5)
+    ee = pm.getFrameId("ee")
+    for g in (np.zeros(3), np.array([0.3, -1.0, -9.81])):
+        pm.gravity.linear = g
+        tau = tc.inverse_dynamics(model, q, qd, qdd, gravity=torch.as_tensor(g))
+        fk = _fk(model, q)
+        ref = np.zeros((q.shape[0], 15))
+        for k in range(q.shape[0]):
+            qp, vp, ap = np.zeros(20), np.zeros(15), np.zeros(15)
+            for name in model.joint_names:
+                j = pm.joints[pm.getJointId(name)]
+                s = model.q_slice(name)
+                wxyz = tc.so3.rotvec_to_quat(q[k, s]).numpy()
+                qp[j.idx_q:j.idx_q + 4] = [wxyz[1], wxyz[2], wxyz[3], wxyz[0]]  # Pinocchio: x y z w
+                vp[j.idx_v:j.idx_v + 3] = qd[k, s].numpy()
+                ap[j.idx_v:j.idx_v + 3] = qdd[k, s].numpy()
+            t = pin.rnea(pm, pd, qp, vp, ap)
+            for name in model.joint_names:
+                j = pm.joints[pm.getJointId(name)]
+                ref[k, model.q_slice(name)] = t[j.idx_v:j.idx_v + 3]
+            pin.framesForwardKinematics(pm, pd, qp)
+            np.testing.assert_allclose(fk.p[k, model.link("ee")].numpy(), pd.oMf[ee].translation, atol=1e-12)
+            np.testing.assert_allclose(fk.R[k, model.link("ee")].numpy(), pd.oMf[ee].rotation, atol=1e-12)
+        _check_tau(tau, torch.as_tensor(ref))
+
+
+# ---------------------------------------------------------------------------------------------- details
+def test_limits_ref_sites_gravity_flag():
+    xml = """<mujoco model="small"><compiler angle="radian"/>
+      <option gravity="0 0 -5"><flag gravity="disable"/></option>
+      <worldbody><body name="a" pos="0 0 1">
+        <inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>
+        <joint name="h" type="hinge" axis="0 1 0" range="-1 2" limited="true" ref="0.5" actuatorfrcrange="-7 3"/>
+        <site name="a"/>
+        <body><inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/><joint type="slide"/></body>
+      </body></worldbody></mujoco>"""
+    model = load_mjcf(xml)
+    assert torch.all(model.gravity == 0)  # <flag gravity="disable"/>
+    s = model.q_slice("h")
+    assert model.lower[s].item() == pytest.approx(-1.5) and model.upper[s].item() == pytest.approx(1.5)
+    assert model.effort_limit[s].item() == 7.0
+    assert "site:a" in model.link_names and "body2" in model.link_names and "joint1" in model.joint_names
+    assert "site:a" not in load_mjcf(xml, sites=False).link_names
+
+
+def test_errors():
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        load_mjcf("/nonexistent/robot.xml")
+    with pytest.raises(ModelError, match="XML parse error"):
+        load_mjcf("<mujoco><worldbody><body></worldbody></mujoco>")
+    with pytest.raises(ModelError, match="free joint can only be used on top level"):
+        load_mjcf("""<mujoco><worldbody><body><inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>
+            <joint type="hinge"/><body><inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/><freejoint/>
+            </body></body></worldbody></mujoco>""")
+    with pytest.raises(ModelError, match="mass and inertia of moving bodies"):
+        load_mjcf("<mujoco><worldbody><body><joint type='hinge'/></body></worldbody></mujoco>")
+    with pytest.raises(TypeError, match="expected a path, MJCF XML text or mujoco.MjModel"):
+        load_mjcf(42)
+    arm = load_mjcf(ARM)
+    with pytest.raises(ModelError, match="is not a joint of model"):
+        MujocoStateMap(arm, _mj(random_mjcf_tree(0, 4)))

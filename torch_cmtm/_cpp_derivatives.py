@@ -1,0 +1,145 @@
+"""Python wrappers of the C++ Jacobian / VJP kernels (csrc/vjp.cpp, csrc/jacobians.cpp).
+
+Same signatures and return values as the pure-torch reference in
+:mod:`torch_cmtm.algorithms.derivatives` (seed Eqs. 25-27, 32-33, 38, 41):
+
+- :func:`fk_vjp` ``(model, bs, qd, gR, gp, gv, ga) -> (g_dq, g_qd, g_qdd)``
+- :func:`dynamics_vjp` ``(model, bs, fr, qd, g_tau, g_F) -> (g_dq, g_qd, g_qdd)`` (``fr.fj`` only)
+- :func:`dynamics_jacobians` ``(model, bs, fr, qd) -> (dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``
+- :func:`state_jacobians` ``(model, bs, qd) -> (..., nb, 3, 18, nv)``
+
+The kernels are registered as ``torch.ops.torch_cmtm.{fk_vjp, dynamics_vjp, dynamics_jacobians,
+state_jacobians}`` when ``torch_cmtm._C`` loads. Batch dimensions are flattened here, inputs made
+contiguous, and the model is packed once per dtype (the layout of csrc/flat_model.h). CPU tensors only;
+no autograd through these (they *are* the backward passes).
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+
+from . import _cpp
+from .model import Model
+
+__all__ = ["available", "fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians", "flat_model"]
+
+_OPS = ("fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians")
+
+
+def available() -> bool:
+    """Whether the C++ derivative kernels are registered (the extension is built with csrc/vjp.cpp and
+    csrc/jacobians.cpp, and not disabled by ``TORCH_CMTM_FORCE_TORCH``)."""
+    if not _cpp.available():
+        return False
+    ns = torch.ops.torch_cmtm
+    return all(hasattr(ns, name) for name in _OPS)
+
+
+def _pack(model: Model, dtype: torch.dtype):
+    ints = [model.nb, model.nv, len(model.link_body)]
+    ints += [int(x) for x in model.parent] + [int(x) for x in model.jtype]
+    ints += [int(x) for x in model.q_start] + [int(x) for x in model.nqj] + [int(x) for x in model.link_body]
+    nb, nl = model.nb, len(model.link_body)
+    c = lambda t: t.detach().to("cpu", torch.float64)
+    body = torch.cat((c(model.R0).reshape(nb, 9), c(model.p0).reshape(nb, 3), c(model.axis).reshape(nb, 3),
+                      c(model.M).reshape(nb, 36)), 1)
+    link = torch.cat((c(model.link_R).reshape(nl, 9), c(model.link_p).reshape(nl, 3)), 1)
+    reals = torch.cat((body.reshape(-1), link.reshape(-1))).to(dtype).contiguous()
+    return torch.tensor(ints, dtype=torch.int64), reals
+
+
+def flat_model(model: Model, dtype: torch.dtype):
+    """(ints, reals) of csrc/flat_model.h for ``model`` in ``dtype``: ``torch_cmtm._cpp.flat_model`` when the
+    loader provides one, else packed here and cached on the model per dtype."""
+    if hasattr(_cpp, "flat_model") and model.M.dtype == dtype and model.M.device.type == "cpu":
+        return _cpp.flat_model(model)
+    cache = model.__dict__.setdefault("_cpp_deriv_flat", {})
+    if dtype not in cache:
+        cache[dtype] = _pack(model, dtype)
+    return cache[dtype]
+
+
+def _need():
+    if not available():
+        raise RuntimeError("torch_cmtm: the C++ derivative kernels are not available "
+                           f"(extension load error: {_cpp.load_error()}); use torch_cmtm.algorithms.derivatives")
+
+
+def _flat(fn: str, name: str, x: torch.Tensor, batch, inner, dtype) -> torch.Tensor:
+    """Check ``x`` is (*batch, *inner) on the CPU in ``dtype`` and return it as a contiguous (N, *inner)."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{fn}: {name} must be a torch.Tensor, got {type(x).__name__}")
+    want = tuple(batch) + tuple(inner)
+    if tuple(x.shape) != want:
+        raise ValueError(f"{fn}: {name} has shape {tuple(x.shape)}, expected {want}")
+    if x.device.type != "cpu":
+        raise ValueError(f"{fn}: {name} is on {x.device}; the C++ kernels take CPU tensors")
+    if x.dtype != dtype:
+        raise ValueError(f"{fn}: {name} has dtype {x.dtype}, expected {dtype} (the dtype of the body states)")
+    return x.detach().reshape((math.prod(batch),) + tuple(inner)).contiguous()
+
+
+def _setup(fn: str, model: Model, bs, qd: torch.Tensor):
+    _need()
+    if not isinstance(model, Model):
+        raise TypeError(f"{fn}: model must be a torch_cmtm.Model, got {type(model).__name__}")
+    v = bs.v
+    if v.dim() < 2 or v.shape[-2:] != (model.nb, 6):
+        raise ValueError(f"{fn}: body states have v of shape {tuple(v.shape)}, expected (..., {model.nb}, 6)")
+    if v.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"{fn}: body states must be float32 or float64, got {v.dtype}")
+    batch, dt = tuple(v.shape[:-2]), v.dtype
+    nb = model.nb
+    F = lambda name, x, inner: _flat(fn, name, x, batch, inner, dt)
+    ints, reals = flat_model(model, dt)
+    st = dict(Rr=F("bs.Rr", bs.Rr, (nb, 3, 3)), pr=F("bs.pr", bs.pr, (nb, 3)), vp=F("bs.vp", bs.vp, (nb, 6)),
+              ap=F("bs.ap", bs.ap, (nb, 6)), qd=F("qd", qd, (model.nv,)))
+    return batch, ints, reals, F, st
+
+
+def fk_vjp(model: Model, bs, qd: torch.Tensor, gR: torch.Tensor, gp: torch.Tensor, gv: torch.Tensor,
+           ga: torch.Tensor):
+    """VJP of the body states (R, p world; v, dv body) w.r.t. (dq tangent, qd, qdd): Eqs. (25-27) contracted;
+    the pose cotangent enters as ``[R^T g_p; 2 vex(R^T g_R)]``. Each result is (..., nv)."""
+    fn = "torch_cmtm fk_vjp"
+    batch, ints, reals, F, st = _setup(fn, model, bs, qd)
+    nb = model.nb
+    out = torch.ops.torch_cmtm.fk_vjp(ints, reals, F("bs.R", bs.R, (nb, 3, 3)), st["Rr"], st["pr"], st["vp"],
+                                      st["ap"], st["qd"], F("gR", gR, (nb, 3, 3)), F("gp", gp, (nb, 3)),
+                                      F("gv", gv, (nb, 6)), F("ga", ga, (nb, 6)))
+    return tuple(o.reshape(batch + (model.nv,)) for o in out)
+
+
+def dynamics_vjp(model: Model, bs, fr, qd: torch.Tensor, g_tau: Optional[torch.Tensor],
+                 g_F: Optional[torch.Tensor]):
+    """VJP of (tau, F_ex) w.r.t. (dq tangent, qd, qdd): the contraction of Eqs. (32), (38), (41) in O(nb).
+    ``g_tau`` (..., nv) and ``g_F`` (..., 6) may be None (zero). Only ``fr.fj`` is used."""
+    fn = "torch_cmtm dynamics_vjp"
+    batch, ints, reals, F, st = _setup(fn, model, bs, qd)
+    nb = model.nb
+    gt = None if g_tau is None else F("g_tau", g_tau, (model.nv,))
+    gF = None if g_F is None else F("g_F", g_F, (6,))
+    out = torch.ops.torch_cmtm.dynamics_vjp(ints, reals, st["Rr"], st["pr"], F("bs.v", bs.v, (nb, 6)), st["vp"],
+                                            st["ap"], F("fr.fj", fr.fj, (nb, 6)), st["qd"], gt, gF)
+    return tuple(o.reshape(batch + (model.nv,)) for o in out)
+
+
+def dynamics_jacobians(model: Model, bs, fr, qd: torch.Tensor):
+    """Full Jacobians of tau (Eq. 38) and F_ex (Eq. 41) w.r.t. (dq tangent, qd, qdd) by Eq. (33)'s recursion:
+    ``(dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``, the leading 3 indexing dq, dqd, dqdd."""
+    fn = "torch_cmtm dynamics_jacobians"
+    batch, ints, reals, F, st = _setup(fn, model, bs, qd)
+    nb, nv = model.nb, model.nv
+    dtau, dF = torch.ops.torch_cmtm.dynamics_jacobians(ints, reals, st["Rr"], st["pr"], F("bs.v", bs.v, (nb, 6)),
+                                                       st["vp"], st["ap"], F("fr.fj", fr.fj, (nb, 6)), st["qd"])
+    return dtau.reshape(batch + (3, nv, nv)), dF.reshape(batch + (3, 6, nv))
+
+
+def state_jacobians(model: Model, bs, qd: torch.Tensor) -> torch.Tensor:
+    """``J_(b,k)`` of Eq. (27) for every body: d(alpha, v, dv of b)/d(dq, dqd, dqdd), (..., nb, 3, 18, nv)."""
+    fn = "torch_cmtm state_jacobians"
+    batch, ints, reals, F, st = _setup(fn, model, bs, qd)
+    J = torch.ops.torch_cmtm.state_jacobians(ints, reals, st["Rr"], st["pr"], st["vp"], st["ap"], st["qd"])
+    return J.reshape(batch + (model.nb, 3, 18, model.nv))
