@@ -124,8 +124,8 @@ template <typename T>
 inline void body_force(const FlatModel<T>& m, int64_t b, const T* v, const T* a, T* f) {
   T Mv[6], Ma[6], c[6];
   const T* M = m.M(b);
-  sm::mv6(M, v, Mv);
-  sm::mv6(M, a, Ma);
+  sm::mv_inertia(M, v, Mv);
+  sm::mv_inertia(M, a, Ma);
   sm::cross_force_dual(v, Mv, c);
   for (int i = 0; i < 6; ++i) f[i] = Ma[i] - c[i];
 }

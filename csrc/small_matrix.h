@@ -46,6 +46,21 @@ template <typename T> inline void mv6(const T* M, const T* x, T* o) {
   }
 }
 
+// o = M x for a rigid-body inertia of Eq. (16), M = [[m E, -[h x]], [[h x], I]] (h = m c, I about the
+// frame origin), read from its row-major 6x6 storage: [m x_l - h x x_a; h x x_l + I x_a]. 42 flops instead
+// of the 66 of mv6; torch_cmtm/_cpp.py::flat_model checks that every M has this structure.
+template <typename T> inline void mv_inertia(const T* M, const T* x, T* o) {
+  const T mass = M[0];
+  const T h[3] = {M[31], M[20], M[24]};  // [h x] at rows 3..5, cols 0..2: h1 = M(5,1), h2 = M(3,2), h3 = M(4,0)
+  T c1[3], c2[3];
+  cross(h, x + 3, c1);
+  cross(h, x, c2);
+  o[0] = mass * x[0] - c1[0]; o[1] = mass * x[1] - c1[1]; o[2] = mass * x[2] - c1[2];
+  o[3] = c2[0] + M[21] * x[3] + M[22] * x[4] + M[23] * x[5];
+  o[4] = c2[1] + M[27] * x[3] + M[28] * x[4] + M[29] * x[5];
+  o[5] = c2[2] + M[33] * x[3] + M[34] * x[4] + M[35] * x[5];
+}
+
 // Threshold of so3._angle_coeffs: theta^2 below it uses the Taylor branch.
 template <typename T> inline T small_angle_t2();
 template <> inline double small_angle_t2<double>() { return 1e-8; }

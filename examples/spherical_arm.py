@@ -169,6 +169,209 @@ def initial_path(t: np.ndarray, fold: float = math.radians(72.0), sign: float = 
     return q
 
 
+def angular_momentum(model: tc.Model, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+    """Angular momentum of the whole arm about the origin, world frame (..., 3): ``sum_b R_b n_b +
+    p_b x R_b f_b`` with ``[f_b; n_b] = M_b v_b`` (Eq. 16 inertia, body-frame twist from Eq. 10). With no
+    gravity the base torque is its rate of change (in link 1's frame)."""
+    z = torch.zeros_like(qd)
+    bs = body_states(model, q, qd, z, q.new_zeros(q.shape[:-1] + (6,)))
+    h = (model.M.to(q.dtype) @ bs.v[..., None])[..., 0]
+    f = (bs.R @ h[..., :3, None])[..., 0]
+    n = (bs.R @ h[..., 3:, None])[..., 0]
+    return (n + torch.linalg.cross(bs.p, f)).sum(-2)
+
+
+def _compensating_rate(model, q, qd, j):
+    """Local angular velocity of spherical joint ``j`` (0-based) that zeroes the angular momentum, the
+    other joints moving at ``qd``: ``psi_j = -A_j^-1 L(qd with psi_j = 0)``, ``A_j = dL/dpsi_j``."""
+    base = qd.clone()
+    base[..., 3 * j:3 * j + 3] = 0
+    cols = torch.zeros(q.shape[:-1] + (3, 15), dtype=q.dtype)
+    for k in range(3):
+        cols[..., k, 3 * j + k] = 1.0
+    Q = torch.cat((q[..., None, :], q[..., None, :].expand(*q.shape[:-1], 3, 15)), -2)
+    L = angular_momentum(model, Q, torch.cat((base[..., None, :], cols), -2))
+    A = L[..., 1:, :].transpose(-1, -2)
+    return -torch.linalg.solve(A, L[..., 0, :, None])[..., 0]
+
+
+def _rates(Rs: np.ndarray, dt: float) -> np.ndarray:
+    """Local angular velocities (N, J, 3) of rotation sequences (N, J, 3, 3) by central log differences."""
+    Rt = torch.as_tensor(Rs)
+    fwd = so3.log(Rt[:-1].transpose(-1, -2) @ Rt[1:]).numpy() / dt
+    w = np.zeros(Rs.shape[:-1])
+    w[1:-1] = 0.5 * (fwd[1:] + fwd[:-1])
+    w[0], w[-1] = fwd[0], fwd[-1]
+    return w
+
+
+def fold_path(model, u: np.ndarray, fold: float, windows) -> np.ndarray:
+    """Relative joint rotations (N, 5, 3, 3) of the accordion fold on the phase-local times ``u`` (from the
+    straight arm, base frame = identity): links 1..4 as designed, joint 5 integrated (Heun on SO(3)) so
+    that the angular momentum stays zero (the end effector is unconstrained, so link 5 is free)."""
+    (b0, b1), (c0, c1) = windows
+    a = np.array([-1.0, 1.0, 0.0]) / math.sqrt(2.0)
+    y = np.array([0.0, 1.0, 0.0])
+    N = len(u)
+    rel = np.zeros((N, 5, 3, 3))
+    for i, ui in enumerate(u):
+        b = fold * _smooth((ui - b0) / (b1 - b0))
+        c = fold * _smooth((ui - c0) / (c1 - c0))
+        Rw = [_rot_axis(y, -b), _rot_axis(y, b), _rot_axis(a, c), _rot_axis(a, -c)]
+        rel[i, 0] = Rw[0]
+        for k in range(1, 4):
+            rel[i, k] = Rw[k - 1].T @ Rw[k]
+    dt = u[1] - u[0]
+    w = _rates(rel[:, :4], dt)
+    R5 = np.eye(3)
+    rel[0, 4] = R5
+    dtype = torch.float64
+
+    def psi5(i, R5_):
+        rr = rel[i].copy()
+        rr[4] = R5_
+        q = so3.log(torch.as_tensor(rr)).reshape(15)
+        qd = torch.zeros(15, dtype=dtype)
+        qd[:12] = torch.as_tensor(w[i]).reshape(12)
+        return _compensating_rate(model, q, qd, 4).numpy()
+
+    for i in range(N - 1):
+        p0 = psi5(i, R5)
+        Rp = R5 @ _rot_axis(p0, dt)
+        p1 = psi5(i + 1, Rp)
+        R5 = R5 @ _rot_axis(0.5 * (p0 + p1), dt)
+        rel[i + 1, 4] = R5
+    return rel
+
+
+def _loop_offsets(tau: torch.Tensor, coef: torch.Tensor):
+    """Closed shape loop: rotation-vector offsets and their rates (T, 12) for phase-local tau in [0, 1]:
+    ``bump(tau) sum_j (a_j sin 2 pi j tau + b_j cos 2 pi j tau)``, bump = sin^3(pi tau) (zero offset,
+    velocity and acceleration at both ends); coef (2, J, 12)."""
+    J = coef.shape[1]
+    k = 2 * math.pi * torch.arange(1, J + 1, dtype=tau.dtype)
+    ph = tau[:, None] * k
+    S, C = torch.sin(ph), torch.cos(ph)
+    g = S @ coef[0] + C @ coef[1]
+    gd = (C * k) @ coef[0] - (S * k) @ coef[1]
+    sp = torch.sin(math.pi * tau)[:, None]
+    cp = torch.cos(math.pi * tau)[:, None]
+    bump, bumpd = sp ** 3, 3 * sp ** 2 * cp * math.pi
+    return bump * g, bumpd * g + bump * gd
+
+
+def _loop_holonomy(model, s0: torch.Tensor, coef: torch.Tensor, duration: float, n: int = 160):
+    """Base rotation accumulated over the closed shape loop at zero angular momentum (left-invariant
+    connection ``psi_1 = -A_1(s)^-1 L(0, s_dot)``, midpoint rule), and the shapes visited (n, 12)."""
+    tau = (torch.arange(n, dtype=s0.dtype) + 0.5) / n
+    off, offd = _loop_offsets(tau, coef)
+    r = (s0 + off).reshape(n, 4, 3)
+    rd = (offd / duration).reshape(n, 4, 3)
+    from torch_cmtm.trajectory import _rot_rates
+    w, _ = _rot_rates(r, rd, torch.zeros_like(rd))
+    q = torch.cat((torch.zeros(n, 3, dtype=s0.dtype), r.reshape(n, 12)), -1)
+    qd = torch.cat((torch.zeros(n, 3, dtype=s0.dtype), w.reshape(n, 12)), -1)
+    psi1 = _compensating_rate(model, q, qd, 0)
+    dt = duration / n
+    H = torch.eye(3, dtype=s0.dtype)
+    for k in range(n):
+        H = H @ so3.exp(psi1[k] * dt)
+    return H, q
+
+
+def design_loop(model, s0: np.ndarray, H_target: np.ndarray, duration: float, harmonics: int = 2,
+                iters: int = 150, seed: int = 0):
+    """Shape-loop coefficients whose zero-momentum holonomy is ``H_target`` (the falling-cat turn),
+    keeping joints 2..5 in the obstacle-free ball (|p| <= 0.285 m) and 0.105 m apart."""
+    g = torch.Generator().manual_seed(seed)
+    coef = (0.3 * torch.randn(2, harmonics, 12, generator=g, dtype=torch.float64)).requires_grad_(True)
+    s0t = torch.as_tensor(s0)
+    Ht = torch.as_tensor(H_target)
+    opt = torch.optim.LBFGS([coef], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe",
+                            tolerance_grad=1e-12, tolerance_change=1e-15)
+
+    def loss_parts():
+        H, q = _loop_holonomy(model, s0t, coef, duration)
+        err = so3.vex(Ht.T @ H - H.T @ Ht) * 0.5
+        P, _ = arm_points(model, q)
+        ball = torch.relu(P[:, 1:].norm(dim=-1) - 0.285).square().sum()
+        selfc = torch.relu(0.105 - pair_distances(P)).square().sum()
+        return err.square().sum(), ball + selfc, 1e-4 * coef.square().sum()
+
+    def closure():
+        opt.zero_grad()
+        e, p, r = loss_parts()
+        tot = 100 * e + 1e3 * p + r
+        tot.backward()
+        return tot
+
+    opt.step(closure)
+    with torch.no_grad():
+        e, p, r = loss_parts()
+    return coef.detach(), float(e.sqrt()), float(p)
+
+
+def zero_momentum_path(model, n_per_s: int = 400, fold: float = math.radians(72.0),
+                       windows=((0.0, 0.25), (0.1, 0.3)), seed: int = 0, verbose: bool = False):
+    """The initial trajectory (t, q) on ``2 n_per_s + 1`` samples: in each second fold (zero momentum by
+    joint 5), turn by a shape loop of zero momentum (the base follows the connection; the loop is solved
+    for the 90 degree holonomy), unfold (the fold mirrored in time)."""
+    u = np.linspace(0.0, 1.0, n_per_s + 1)
+    f_end = windows[1][1]
+    nf = int(round(f_end * n_per_s))
+    fold_rel = fold_path(model, u[:nf + 1], fold, windows)
+    s0 = so3.log(torch.as_tensor(fold_rel[-1, 1:])).reshape(12).numpy()
+    B = float(fold)
+    bases = (np.eye(3), _rot("x", -math.pi / 2), _rot("z", -math.pi / 2) @ _rot("x", -math.pi / 2))
+    dur = 1.0 - 2 * f_end
+    q_all = np.zeros((2 * n_per_s + 1, 15))
+    info = []
+    for ph in range(2):
+        Rstart = bases[ph] @ fold_rel[-1, 0]
+        Rend = bases[ph + 1] @ fold_rel[-1, 0]
+        Ht = Rstart.T @ Rend
+        best = None
+        for trial in range(3):
+            coef, err, pen = design_loop(model, s0, Ht, dur, seed=seed + 7 * trial + ph)
+            if best is None or err + pen < best[1] + best[2]:
+                best = (coef, err, pen)
+            if err < 1e-3 and pen < 1e-6:
+                break
+        coef, err, pen = best
+        info.append((err, pen))
+        if verbose:
+            print(f"phase {ph}: loop holonomy error {err:.2e} rad, geometry penalty {pen:.1e}")
+        n_turn = n_per_s - 2 * nf
+        # integrate the base over the turn on the fine grid (midpoint rule)
+        taus = (np.arange(n_turn) + 0.5) / n_turn
+        tt = torch.as_tensor(taus)
+        off, offd = _loop_offsets(tt, coef)
+        r = (torch.as_tensor(s0) + off).reshape(-1, 4, 3)
+        from torch_cmtm.trajectory import _rot_rates
+        w, _ = _rot_rates(r, (offd / dur).reshape(-1, 4, 3), torch.zeros_like(r))
+        qz = torch.cat((torch.zeros(n_turn, 3, dtype=torch.float64), r.reshape(-1, 12)), -1)
+        qdz = torch.cat((torch.zeros(n_turn, 3, dtype=torch.float64), w.reshape(-1, 12)), -1)
+        psi1 = _compensating_rate(model, qz, qdz, 0).numpy()
+        off_grid, _ = _loop_offsets(torch.as_tensor(np.arange(n_turn + 1) / n_turn), coef)
+        R1 = Rstart.copy()
+        i0 = ph * n_per_s
+        for i in range(nf + 1):  # fold
+            q_all[i0 + i, :3] = _log(bases[ph] @ fold_rel[i, 0])
+            q_all[i0 + i, 3:] = so3.log(torch.as_tensor(fold_rel[i, 1:])).reshape(12).numpy()
+        dtt = dur / n_turn
+        for k in range(n_turn + 1):  # turn
+            q_all[i0 + nf + k, :3] = _log(R1)
+            q_all[i0 + nf + k, 3:] = s0 + off_grid[k].numpy()
+            if k < n_turn:
+                R1 = R1 @ _rot_axis(psi1[k], dtt)
+        for i in range(nf + 1):  # unfold: the fold mirrored in time
+            j = i0 + n_per_s - i
+            q_all[j, :3] = _log(bases[ph + 1] @ fold_rel[i, 0])
+            q_all[j, 3:] = so3.log(torch.as_tensor(fold_rel[i, 1:])).reshape(12).numpy()
+    t = np.linspace(0.0, T_END, 2 * n_per_s + 1)
+    return t, q_all, info
+
+
 def end_configuration() -> np.ndarray:
     q = np.zeros(15)
     q[:3] = _log(_rot("z", -math.pi / 2) @ _rot("x", -math.pi / 2))

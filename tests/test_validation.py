@@ -39,9 +39,8 @@ ALL = list(FUNCS)
 
 
 def name(fn):
-    """The function name an error message starts with. zmp validates through external_wrench and its
-    messages say so (reported to the lead: zmp should name itself); accept either for now."""
-    return "(zmp|external_wrench)" if fn == "zmp" else fn
+    """The function name an error message starts with."""
+    return fn
 
 
 @pytest.mark.parametrize("fn", ALL)

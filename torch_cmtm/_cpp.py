@@ -71,6 +71,7 @@ def flat_model(m) -> Tuple[torch.Tensor, torch.Tensor]:
     if m.M.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"torch_cmtm C++ kernels need a float32/float64 model, got {m.M.dtype}")
     nb, nl = m.nb, len(m.link_names)
+    _check_inertia_structure(m)
     ints = torch.tensor([nb, m.nv, nl] + list(m.parent) + list(m.jtype) + [int(s) for s in m.q_start]
                         + list(m.nqj) + list(m.link_body), dtype=torch.int64)
     body = torch.cat((m.R0.reshape(nb, 9), m.p0.reshape(nb, 3), m.axis.reshape(nb, 3), m.M.reshape(nb, 36)), 1)
@@ -80,6 +81,24 @@ def flat_model(m) -> Tuple[torch.Tensor, torch.Tensor]:
         _C.check_model(ints, reals)
     m._cpp = (ints, reals)
     return m._cpp
+
+
+def _check_inertia_structure(m) -> None:
+    """The kernels read ``M`` as the rigid-body inertia of Eq. (16), ``[[m E, -[h x]], [[h x], I]]``
+    (csrc/small_matrix.h::mv_inertia); refuse any other 6x6 instead of computing wrong forces."""
+    M = m.M.detach().to(torch.float64)
+    scale = 1.0 + float(M.abs().max()) if M.numel() else 1.0
+    tol = (1e-9 if m.M.dtype == torch.float64 else 1e-5) * scale
+    eye = torch.eye(3, dtype=torch.float64)
+    H = M[:, 3:, :3]
+    bad = ((M[:, :3, :3] - M[:, :1, :1] * eye).abs().amax((-1, -2)) > tol) \
+        | ((M[:, :3, 3:] - H.transpose(-1, -2)).abs().amax((-1, -2)) > tol) \
+        | ((H + H.transpose(-1, -2)).abs().amax((-1, -2)) > tol) \
+        | ((M[:, 3:, 3:] - M[:, 3:, 3:].transpose(-1, -2)).abs().amax((-1, -2)) > tol)
+    if bool(bad.any()):
+        b = int(bad.nonzero()[0, 0])
+        raise ValueError(f"torch_cmtm C++ kernels: body {b} of model {m.name!r} has a 6x6 inertia that is not "
+                         "of the rigid-body form [[m E, -[h x]], [[h x], I]] of Eq. (16); use the torch backend")
 
 
 def _prep(fn: str, m, q: torch.Tensor, *xs, sizes=None):

@@ -132,7 +132,8 @@ def dynamics_jacobians(model: Model, bs, fr, qd: torch.Tensor):
     fn = "torch_cmtm dynamics_jacobians"
     batch, ints, reals, F, st = _setup(fn, model, bs, qd)
     nb, nv = model.nb, model.nv
-    dtau, dF = torch.ops.torch_cmtm.dynamics_jacobians(ints, reals, st["Rr"], st["pr"], F("bs.v", bs.v, (nb, 6)),
+    dtau, dF = torch.ops.torch_cmtm.dynamics_jacobians(ints, reals, F("bs.R", bs.R, (nb, 3, 3)),
+                                                       F("bs.p", bs.p, (nb, 3)), F("bs.v", bs.v, (nb, 6)),
                                                        st["vp"], st["ap"], F("fr.fj", fr.fj, (nb, 6)), st["qd"])
     return dtau.reshape(batch + (3, nv, nv)), dF.reshape(batch + (3, 6, nv))
 

@@ -76,7 +76,9 @@ def external_wrench(model: Model, q, qd, qdd, gravity=None) -> torch.Tensor:
 
 def zmp(model: Model, q, qd, qdd, plane_height: float = 0.0, gravity=None) -> torch.Tensor:
     """Zero-moment point (..., 2) on the plane ``z = plane_height`` (Eq. 40 generalised, DESIGN.md)."""
-    return dyn.zmp_from_wrench(external_wrench(model, q, qd, qdd, gravity), plane_height)
+    m, q, qd, qdd = check_state(model, "zmp", q, qd, qdd, need=("q", "qd", "qdd"))
+    F = backend.external_wrench(m, q, qd, qdd, gravity_acc(m, gravity, q))
+    return dyn.zmp_from_wrench(F, plane_height)
 
 
 def center_of_mass(model: Model, q, qd=None, qdd=None):
