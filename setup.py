@@ -3,7 +3,7 @@
 torch is deliberately NOT in ``install_requires``: pip would otherwise be free to pull a (huge) CUDA
 build. Install the CPU torch first, then build against it without build isolation::
 
-    pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+    pip install torch==2.13.0   # the CPU build; pin it
     pip install --no-build-isolation -e .            # or: pip install --no-build-isolation -e .[test]
 
 ``TORCH_CMTM_NO_EXT=1`` skips the extension (pure-torch install); ``MAX_JOBS`` bounds the parallel
@@ -25,7 +25,7 @@ def _ext_modules():
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise RuntimeError(
             "torch_cmtm's C++ extension is built against the installed torch: install torch first "
-            "(e.g. pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu), then run "
+            "(e.g. pip install torch==2.13.0   # the CPU build; pin it), then run "
             "pip install --no-build-isolation -e . (or set TORCH_CMTM_NO_EXT=1 for a pure-torch install)"
         ) from e
     os.environ.setdefault("MAX_JOBS", "2")

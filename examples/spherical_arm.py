@@ -181,9 +181,10 @@ def angular_momentum(model: tc.Model, q: torch.Tensor, qd: torch.Tensor) -> torc
     return (n + torch.linalg.cross(bs.p, f)).sum(-2)
 
 
-def _compensating_rate(model, q, qd, j):
+def _compensating_rate(model, q, qd, j, axis=None):
     """Local angular velocity of spherical joint ``j`` (0-based) that zeroes the angular momentum, the
-    other joints moving at ``qd``: ``psi_j = -A_j^-1 L(qd with psi_j = 0)``, ``A_j = dL/dpsi_j``."""
+    other joints moving at ``qd``: ``psi_j = -A_j^-1 L(qd with psi_j = 0)``, ``A_j = dL/dpsi_j``; with a
+    local ``axis`` (3,), the rate about that axis only (least squares: planar motions)."""
     base = qd.clone()
     base[..., 3 * j:3 * j + 3] = 0
     cols = torch.zeros(q.shape[:-1] + (3, 15), dtype=q.dtype)
@@ -192,6 +193,11 @@ def _compensating_rate(model, q, qd, j):
     Q = torch.cat((q[..., None, :], q[..., None, :].expand(*q.shape[:-1], 3, 15)), -2)
     L = angular_momentum(model, Q, torch.cat((base[..., None, :], cols), -2))
     A = L[..., 1:, :].transpose(-1, -2)
+    if axis is not None:
+        ax = torch.as_tensor(axis, dtype=q.dtype)
+        col = A @ ax
+        alpha = -(col * L[..., 0, :]).sum(-1) / col.square().sum(-1)
+        return alpha[..., None] * ax
     return -torch.linalg.solve(A, L[..., 0, :, None])[..., 0]
 
 
@@ -207,8 +213,10 @@ def _rates(Rs: np.ndarray, dt: float) -> np.ndarray:
 
 def fold_path(model, u: np.ndarray, fold: float, windows) -> np.ndarray:
     """Relative joint rotations (N, 5, 3, 3) of the accordion fold on the phase-local times ``u`` (from the
-    straight arm, base frame = identity): links 1..4 as designed, joint 5 integrated (Heun on SO(3)) so
-    that the angular momentum stays zero (the end effector is unconstrained, so link 5 is free)."""
+    straight arm, base frame = identity), planar in the diagonal plane normal to a = (-1, 1, 0)/sqrt2:
+    link orientations Ra(-b), Ra(b), Ra(c), Ra(-c) (joints 3 and 5 stay on the axis; joints 2 and 4 move
+    towards the hoops' corners, where the holes are widest), and link 5 turned about a (integrated,
+    Heun on SO(3)) so that the angular momentum stays zero: the end effector is unconstrained."""
     (b0, b1), (c0, c1) = windows
     a = np.array([-1.0, 1.0, 0.0]) / math.sqrt(2.0)
     y = np.array([0.0, 1.0, 0.0])
@@ -217,7 +225,7 @@ def fold_path(model, u: np.ndarray, fold: float, windows) -> np.ndarray:
     for i, ui in enumerate(u):
         b = fold * _smooth((ui - b0) / (b1 - b0))
         c = fold * _smooth((ui - c0) / (c1 - c0))
-        Rw = [_rot_axis(y, -b), _rot_axis(y, b), _rot_axis(a, c), _rot_axis(a, -c)]
+        Rw = [_rot_axis(a, -b), _rot_axis(a, b), _rot_axis(a, c), _rot_axis(a, -c)]
         rel[i, 0] = Rw[0]
         for k in range(1, 4):
             rel[i, k] = Rw[k - 1].T @ Rw[k]
@@ -233,7 +241,7 @@ def fold_path(model, u: np.ndarray, fold: float, windows) -> np.ndarray:
         q = so3.log(torch.as_tensor(rr)).reshape(15)
         qd = torch.zeros(15, dtype=dtype)
         qd[:12] = torch.as_tensor(w[i]).reshape(12)
-        return _compensating_rate(model, q, qd, 4).numpy()
+        return _compensating_rate(model, q, qd, 4, axis=a).numpy()
 
     for i in range(N - 1):
         p0 = psi5(i, R5)
@@ -244,7 +252,7 @@ def fold_path(model, u: np.ndarray, fold: float, windows) -> np.ndarray:
     return rel
 
 
-def _loop_offsets(tau: torch.Tensor, coef: torch.Tensor):
+def _loop_offsets(tau: torch.Tensor, coef: torch.Tensor, second: bool = False):
     """Closed shape loop: rotation-vector offsets and their rates (T, 12) for phase-local tau in [0, 1]:
     ``bump(tau) sum_j (a_j sin 2 pi j tau + b_j cos 2 pi j tau)``, bump = sin^3(pi tau) (zero offset,
     velocity and acceleration at both ends); coef (2, J, 12)."""
@@ -256,47 +264,60 @@ def _loop_offsets(tau: torch.Tensor, coef: torch.Tensor):
     gd = (C * k) @ coef[0] - (S * k) @ coef[1]
     sp = torch.sin(math.pi * tau)[:, None]
     cp = torch.cos(math.pi * tau)[:, None]
+    gdd = -(S * k * k) @ coef[0] - (C * k * k) @ coef[1]
     bump, bumpd = sp ** 3, 3 * sp ** 2 * cp * math.pi
+    bumpdd = (6 * sp * cp * cp - 3 * sp ** 3) * math.pi ** 2
+    if second:
+        return bump * g, bumpd * g + bump * gd, bumpdd * g + 2 * bumpd * gd + bump * gdd
     return bump * g, bumpd * g + bump * gd
 
 
-def _loop_holonomy(model, s0: torch.Tensor, coef: torch.Tensor, duration: float, n: int = 160):
+def _loop_holonomy(model, s0: torch.Tensor, coef: torch.Tensor, duration: float, n: int = 100):
     """Base rotation accumulated over the closed shape loop at zero angular momentum (left-invariant
-    connection ``psi_1 = -A_1(s)^-1 L(0, s_dot)``, midpoint rule), and the shapes visited (n, 12)."""
+    connection ``psi_1 = -A_1(s)^-1 L(0, s_dot)``, midpoint rule), the shapes visited (n, 15, base
+    zero) and the joint torques along the loop (n, 15; with no gravity they do not depend on the base
+    orientation, only on its rates, so the base's psi_1 and its derivative enter)."""
+    from torch_cmtm.trajectory import _rot_rates
     tau = (torch.arange(n, dtype=s0.dtype) + 0.5) / n
-    off, offd = _loop_offsets(tau, coef)
+    off, offd, offdd = _loop_offsets(tau, coef, second=True)
     r = (s0 + off).reshape(n, 4, 3)
     rd = (offd / duration).reshape(n, 4, 3)
-    from torch_cmtm.trajectory import _rot_rates
-    w, _ = _rot_rates(r, rd, torch.zeros_like(rd))
-    q = torch.cat((torch.zeros(n, 3, dtype=s0.dtype), r.reshape(n, 12)), -1)
-    qd = torch.cat((torch.zeros(n, 3, dtype=s0.dtype), w.reshape(n, 12)), -1)
+    rdd = (offdd / duration ** 2).reshape(n, 4, 3)
+    w, dw = _rot_rates(r, rd, rdd)
+    z = torch.zeros(n, 3, dtype=s0.dtype)
+    q = torch.cat((z, r.reshape(n, 12)), -1)
+    qd = torch.cat((z, w.reshape(n, 12)), -1)
     psi1 = _compensating_rate(model, q, qd, 0)
     dt = duration / n
     H = torch.eye(3, dtype=s0.dtype)
     for k in range(n):
         H = H @ so3.exp(psi1[k] * dt)
-    return H, q
+    dpsi1 = torch.gradient(psi1, spacing=dt, dim=0)[0]
+    qd = torch.cat((psi1, w.reshape(n, 12)), -1)
+    qdd = torch.cat((dpsi1, dw.reshape(n, 12)), -1)
+    tq = tc.inverse_dynamics(model, q, qd, qdd)
+    return H, q, tq
 
 
 def design_loop(model, s0: np.ndarray, H_target: np.ndarray, duration: float, harmonics: int = 2,
-                iters: int = 150, seed: int = 0):
+                iters: int = 100, seed: int = 0):
     """Shape-loop coefficients whose zero-momentum holonomy is ``H_target`` (the falling-cat turn),
     keeping joints 2..5 in the obstacle-free ball (|p| <= 0.285 m) and 0.105 m apart."""
     g = torch.Generator().manual_seed(seed)
-    coef = (0.3 * torch.randn(2, harmonics, 12, generator=g, dtype=torch.float64)).requires_grad_(True)
+    coef = (0.2 * torch.randn(2, harmonics, 12, generator=g, dtype=torch.float64)).requires_grad_(True)
     s0t = torch.as_tensor(s0)
     Ht = torch.as_tensor(H_target)
     opt = torch.optim.LBFGS([coef], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe",
                             tolerance_grad=1e-12, tolerance_change=1e-15)
 
     def loss_parts():
-        H, q = _loop_holonomy(model, s0t, coef, duration)
-        err = so3.vex(Ht.T @ H - H.T @ Ht) * 0.5
+        H, q, tq = _loop_holonomy(model, s0t, coef, duration)
+        err = (H - Ht).square().sum().sqrt() / math.sqrt(8.0)  # = sin(angle / 2) of Ht^T H
         P, _ = arm_points(model, q)
         ball = torch.relu(P[:, 1:].norm(dim=-1) - 0.285).square().sum()
         selfc = torch.relu(0.105 - pair_distances(P)).square().sum()
-        return err.square().sum(), ball + selfc, 1e-4 * coef.square().sum()
+        torque = torch.relu(tq[:, 3:].abs() / (0.95 * TAU_OTHER) - 1).square().sum()
+        return err.square().sum(), ball + selfc + 1e-3 * torque, 1e-4 * coef.square().sum() + 1e-6 * tq.square().sum()
 
     def closure():
         opt.zero_grad()
@@ -312,7 +333,7 @@ def design_loop(model, s0: np.ndarray, H_target: np.ndarray, duration: float, ha
 
 
 def zero_momentum_path(model, n_per_s: int = 400, fold: float = math.radians(72.0),
-                       windows=((0.0, 0.25), (0.1, 0.3)), seed: int = 0, verbose: bool = False):
+                       windows=((0.0, 0.16), (0.09, 0.24)), seed: int = 0, verbose: bool = False):
     """The initial trajectory (t, q) on ``2 n_per_s + 1`` samples: in each second fold (zero momentum by
     joint 5), turn by a shape loop of zero momentum (the base follows the connection; the loop is solved
     for the 90 degree holonomy), unfold (the fold mirrored in time)."""
@@ -335,12 +356,15 @@ def zero_momentum_path(model, n_per_s: int = 400, fold: float = math.radians(72.
             coef, err, pen = design_loop(model, s0, Ht, dur, seed=seed + 7 * trial + ph)
             if best is None or err + pen < best[1] + best[2]:
                 best = (coef, err, pen)
-            if err < 1e-3 and pen < 1e-6:
+            if err < 2e-3 and pen < 1e-4:
                 break
         coef, err, pen = best
         info.append((err, pen))
         if verbose:
-            print(f"phase {ph}: loop holonomy error {err:.2e} rad, geometry penalty {pen:.1e}")
+            with torch.no_grad():
+                tq = _loop_holonomy(model, torch.as_tensor(s0), coef, dur)[2]
+            print(f"phase {ph}: loop holonomy error {err:.2e} rad, geometry penalty {pen:.1e}, "
+                  f"max loop torque {float(tq[:, 3:].abs().max()):.1f} Nm")
         n_turn = n_per_s - 2 * nf
         # integrate the base over the turn on the fine grid (midpoint rule)
         taus = (np.arange(n_turn) + 0.5) / n_turn
@@ -369,7 +393,22 @@ def zero_momentum_path(model, n_per_s: int = 400, fold: float = math.radians(72.
             q_all[j, :3] = _log(bases[ph + 1] @ fold_rel[i, 0])
             q_all[j, 3:] = so3.log(torch.as_tensor(fold_rel[i, 1:])).reshape(12).numpy()
     t = np.linspace(0.0, T_END, 2 * n_per_s + 1)
-    return t, q_all, info
+    return t, unwrap_rotvecs(q_all), info
+
+
+def unwrap_rotvecs(q: np.ndarray) -> np.ndarray:
+    """Make rotation-vector samples (N, 3k) continuous in time: where log's angle-in-[0, pi] branch
+    jumps, use the equivalent vector ``r (1 - 2 pi / |r|)`` (the same rotation) instead."""
+    q = q.copy()
+    for j in range(q.shape[1] // 3):
+        r = q[:, 3 * j:3 * j + 3]
+        for i in range(1, len(r)):
+            n = np.linalg.norm(r[i])
+            if n > 1e-9:
+                alt = [r[i] * (1 - 2 * math.pi * k / n) for k in (-1, 1)]
+                cands = [r[i]] + alt
+                r[i] = min(cands, key=lambda c: np.linalg.norm(c - r[i - 1]))
+    return q
 
 
 def end_configuration() -> np.ndarray:

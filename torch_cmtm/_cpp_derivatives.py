@@ -55,10 +55,13 @@ def flat_model(model: Model, dtype: torch.dtype):
     loader provides one, else packed here and cached on the model per dtype."""
     if hasattr(_cpp, "flat_model") and model.M.dtype == dtype and model.M.device.type == "cpu":
         return _cpp.flat_model(model)
-    cache = model.__dict__.setdefault("_cpp_deriv_flat", {})
-    if dtype not in cache:
-        cache[dtype] = _pack(model, dtype)
-    return cache[dtype]
+    cache = model.__dict__.get("_cpp_deriv_flat")
+    if cache is None or cache[0] is not model.M:  # Model.to() copies __dict__: rebuild for a new M
+        cache = (model.M, {})
+        model._cpp_deriv_flat = cache
+    if dtype not in cache[1]:
+        cache[1][dtype] = _pack(model, dtype)
+    return cache[1][dtype]
 
 
 def _need():

@@ -96,7 +96,7 @@ class KinematicsFn(torch.autograd.Function):
         bs = BodyStates(*saved)
         m = ctx.model
         z = lambda g, like: torch.zeros_like(like) if g is None else g
-        gq, gqd, gqdd = der.fk_vjp(m, bs, qd, z(gR, bs.R), z(gp, bs.p), z(gv, bs.v), z(ga, bs.a))
+        gq, gqd, gqdd = _forward_impl().fk_vjp(m, bs, qd, z(gR, bs.R), z(gp, bs.p), z(gv, bs.v), z(ga, bs.a))
         return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None
 
 

@@ -15,6 +15,7 @@ import contextlib
 import torch
 
 from . import _cpp
+from . import _cpp_derivatives as _cppd
 from .algorithms import derivatives as der
 from .algorithms import dynamics as dyn
 from .algorithms.kinematics import BodyStates, body_states, link_states
@@ -91,10 +92,35 @@ def forward_states(m, q, qd, qdd, base_acc, with_forces: bool):
         return bs, (dyn.body_forces(m, bs) if with_forces else None)
 
 
+def _cpp_der_ok(*ts) -> bool:
+    """C++ derivative kernels apply to CPU tensors outside torch.func transforms (cotangents included:
+    under jacrev they are wrapped while the saved states are not)."""
+    return _BACKEND != "torch" and _cppd.available() and all(
+        t.device.type == "cpu" and not _wrapped(t) for t in ts if t is not None)
+
+
 def dynamics_vjp(m, bs, fr, qd, g_tau, g_F):
-    if uses_cpp(qd) and hasattr(_cpp, "dynamics_vjp"):
-        return _cpp.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+    if _cpp_der_ok(qd, bs.v, g_tau, g_F):
+        return _cppd.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
     return der.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+
+
+def fk_vjp(m, bs, qd, gR, gp, gv, ga):
+    if _cpp_der_ok(qd, bs.v, gR, gp, gv, ga):
+        return _cppd.fk_vjp(m, bs, qd, gR, gp, gv, ga)
+    return der.fk_vjp(m, bs, qd, gR, gp, gv, ga)
+
+
+def dynamics_jacobians(m, bs, fr, qd):
+    if _cpp_der_ok(qd, bs.v):
+        return _cppd.dynamics_jacobians(m, bs, fr, qd)
+    return der.dynamics_jacobians(m, bs, fr, qd)
+
+
+def state_jacobians(m, bs, qd):
+    if _cpp_der_ok(qd, bs.v):
+        return _cppd.state_jacobians(m, bs, qd)
+    return der.state_jacobians(m, bs, qd)
 
 
 # ---- what the public API calls ----------------------------------------------------------------------

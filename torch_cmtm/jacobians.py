@@ -41,7 +41,7 @@ def _q_block_to_coords(m, q, J):
 def _dyn_jacobians(model, fn, q, qd, qdd, gravity):
     m, q, qd, qdd, bs, fr = _states(model, fn, q, qd, qdd, lambda m, q: gravity_acc(m, gravity, q), True)
     with torch.no_grad():
-        dtau, dF = der.dynamics_jacobians(m, bs, fr, qd)
+        dtau, dF = backend.dynamics_jacobians(m, bs, fr, qd)
     return m, q, bs, fr, dtau, dF
 
 
@@ -74,7 +74,7 @@ def zmp_jacobians(model: Model, q, qd, qdd, plane_height=0.0, gravity=None, tang
 def _link_jac(m, bs, qd):
     """Eq. (27) for every link: body Jacobians moved into each link frame by ``diag(Bo, Bo, Bo)``."""
     from .spatial import A_inv
-    J = der.state_jacobians(m, bs, qd)  # (..., nb, 3, 18, nv)
+    J = backend.state_jacobians(m, bs, qd)  # (..., nb, 3, 18, nv)
     idx = torch.as_tensor(m.link_body, device=J.device)
     Jl = J.index_select(-4, idx)
     Bo = A_inv(m.link_p, m.link_R)[:, None]  # (L, 1, 6, 6)
@@ -100,7 +100,7 @@ def center_of_mass_jacobians(model: Model, q, qd=None, qdd=None, tangent: bool =
     ``dc = sum_b R_b (m_b d alpha_lin - [m c_b x] d theta) / m``, and likewise for the derivatives."""
     m, q, qd, qdd, bs, _ = _states(model, "center_of_mass_jacobians", q, qd, qdd, lambda m, q: backend._zero_acc(q), False)
     with torch.no_grad():
-        J = der.state_jacobians(m, bs, qd)  # (..., nb, 3, 18, nv)
+        J = backend.state_jacobians(m, bs, qd)  # (..., nb, 3, 18, nv)
         mb = m.M[:, 0, 0]
         mtot = mb.sum()
         if float(mtot) <= 0:

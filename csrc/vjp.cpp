@@ -1,0 +1,169 @@
+// O(n) vector-Jacobian products of the CMTM recursions (seed Eqs. 25-27, 32, 38, 41): the C++ twins of
+// derivatives.fk_vjp and derivatives.dynamics_vjp. One sample per iteration of the batch loop, a scratch
+// buffer per parallel chunk (no allocation per sample).
+//
+// Registered as torch.ops.torch_cmtm.fk_vjp / torch.ops.torch_cmtm.dynamics_vjp (schemas below); the
+// Python wrappers (torch_cmtm/_cpp_derivatives.py) flatten the batch and pass the flattened model.
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <optional>
+#include <tuple>
+#include <vector>
+
+#include "derivatives.h"
+
+namespace tcm {
+namespace {
+
+// fk_vjp: the pose cotangent becomes one of the local tangent d alpha = [R^T dp; vex(R^T dR)]:
+// u_alpha = [R^T g_p; 2 vex(R^T g_R)]; u_v = g_v, u_a = g_a; then the shared sweep.
+template <typename T>
+void fk_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* R, const T* Rr, const T* pr, const T* vp,
+                   const T* ap, const T* qd, const T* gR, const T* gp, const T* gv, const T* ga, T* gq, T* gqd,
+                   T* gqdd) {
+  const int64_t nb = m.nb, nv = m.nv;
+  at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
+    std::vector<T> scratch(18 * nb);
+    T *ua = scratch.data(), *uv = ua + 6 * nb, *uacc = uv + 6 * nb;
+    for (int64_t n = begin; n < end; ++n) {
+      const T *Rn = R + 9 * nb * n, *gRn = gR + 9 * nb * n, *gpn = gp + 3 * nb * n;
+      const T *gvn = gv + 6 * nb * n, *gan = ga + 6 * nb * n;
+      for (int64_t b = 0; b < nb; ++b) {
+        const T *Rb = Rn + 9 * b, *G = gRn + 9 * b;
+        T X[9];  // R^T g_R
+        for (int i = 0; i < 3; ++i)
+          for (int j = 0; j < 3; ++j) X[3 * i + j] = Rb[i] * G[j] + Rb[3 + i] * G[3 + j] + Rb[6 + i] * G[6 + j];
+        sm::mtv3(Rb, gpn + 3 * b, ua + 6 * b);
+        ua[6 * b + 3] = X[7] - X[5];
+        ua[6 * b + 4] = X[2] - X[6];
+        ua[6 * b + 5] = X[3] - X[1];
+        sm::copy6(gvn + 6 * b, uv + 6 * b);
+        sm::copy6(gan + 6 * b, uacc + 6 * b);
+      }
+      const int64_t o6 = 6 * nb * n, o9 = 9 * nb * n, o3 = 3 * nb * n;
+      der::state_sweep<T, true>(m, Rr + o9, pr + o3, vp + o6, ap + o6, qd + nv * n, ua, uv, uacc, nullptr,
+                                gq + nv * n, gqd + nv * n, gqdd + nv * n);
+    }
+  });
+}
+
+// dynamics_vjp (derivatives.dynamics_vjp): the forward sweep of force cotangents
+// lambda_b = K_b g_tau_b + B_b lambda_p (world: lambda = g_F), rows r_b = [0, -lambda^T D_b, lambda^T M_b]
+// with D^T lambda = -[lambda ^.] (M v) + M [v .] lambda, the [f ^.] term K^T [B lambda_p .]^T f_b^{p(b)},
+// then the shared sweep.
+template <typename T>
+void dynamics_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* Rr, const T* pr, const T* v, const T* vp,
+                         const T* ap, const T* fj, const T* qd, const T* gtau, const T* gF, int64_t gF_stride,
+                         T* gq, T* gqd, T* gqdd) {
+  const int64_t nb = m.nb, nv = m.nv;
+  at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
+    std::vector<T> scratch(24 * nb);
+    T *lam = scratch.data(), *uv = lam + 6 * nb, *uacc = uv + 6 * nb, *extra = uacc + 6 * nb;
+    for (int64_t n = begin; n < end; ++n) {
+      const int64_t o6 = 6 * nb * n, o9 = 9 * nb * n, o3 = 3 * nb * n;
+      const T *Rrn = Rr + o9, *prn = pr + o3, *vn = v + o6, *fjn = fj + o6;
+      const T* gtn = gtau ? gtau + nv * n : nullptr;
+      const T zero6[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
+      const T* gFn = gF ? gF + gF_stride * n : zero6;
+      for (int64_t b = 0; b < nb; ++b) {
+        const int64_t par = m.parent[b];
+        T lp[6], kg[6];
+        sm::inv_transform_motion(Rrn + 9 * b, prn + 3 * b, par < 0 ? gFn : lam + 6 * par, lp);
+        T* lb = lam + 6 * b;
+        if (m.nqj[b] && gtn != nullptr) {
+          K_times(m, b, gtn + m.q_start[b], kg);
+          for (int i = 0; i < 6; ++i) lb[i] = lp[i] + kg[i];
+        } else {
+          sm::copy6(lp, lb);
+        }
+        // rows of H_b contracted with lambda_b (Eqs. 19-20), and the [f ^.] term of Eq. (32)
+        const T* M = m.M(b);
+        T Mv[6], vl[6], MvL[6], c[6];
+        sm::mv6(M, vn + 6 * b, Mv);
+        sm::mv6(M, lb, uacc + 6 * b);  // M symmetric: lambda^T M = (M lambda)^T
+        sm::cross_motion(vn + 6 * b, lb, vl);
+        sm::mv6(M, vl, MvL);
+        sm::cross_force_dual(lb, Mv, c);
+        for (int i = 0; i < 6; ++i) uv[6 * b + i] = c[i] - MvL[i];  // -D^T lambda
+        sm::cross_force_dual(lp, fjn + 6 * b, extra + 6 * b);
+      }
+      der::state_sweep<T, false>(m, Rrn, prn, vp + o6, ap + o6, qd + nv * n, nullptr, uv, uacc, extra,
+                                 gq + nv * n, gqd + nv * n, gqdd + nv * n);
+    }
+  });
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> fk_vjp(const at::Tensor& ints, const at::Tensor& reals,
+                                                      const at::Tensor& R, const at::Tensor& Rr,
+                                                      const at::Tensor& pr, const at::Tensor& vp,
+                                                      const at::Tensor& ap, const at::Tensor& qd_,
+                                                      const at::Tensor& gR, const at::Tensor& gp,
+                                                      const at::Tensor& gv, const at::Tensor& ga) {
+  const char* fn = "torch_cmtm.fk_vjp";
+  const int64_t N = der::check_qd(ints, reals, qd_, fn);
+  const int64_t nb = ints.data_ptr<int64_t>()[0], nv = ints.data_ptr<int64_t>()[1];
+  at::Tensor qd = check_joint_input(qd_, fn, "qd", N, nv, reals);
+  at::Tensor R_ = der::check_state(R, fn, "R", N, nb, {3, 3}, reals);
+  at::Tensor Rr_ = der::check_state(Rr, fn, "Rr", N, nb, {3, 3}, reals);
+  at::Tensor pr_ = der::check_state(pr, fn, "pr", N, nb, {3}, reals);
+  at::Tensor vp_ = der::check_state(vp, fn, "vp", N, nb, {6}, reals);
+  at::Tensor ap_ = der::check_state(ap, fn, "ap", N, nb, {6}, reals);
+  at::Tensor gR_ = der::check_state(gR, fn, "gR", N, nb, {3, 3}, reals);
+  at::Tensor gp_ = der::check_state(gp, fn, "gp", N, nb, {3}, reals);
+  at::Tensor gv_ = der::check_state(gv, fn, "gv", N, nb, {6}, reals);
+  at::Tensor ga_ = der::check_state(ga, fn, "ga", N, nb, {6}, reals);
+  at::Tensor gq = at::empty({N, nv}, qd.options()), gqd = at::empty({N, nv}, qd.options()),
+             gqdd = at::empty({N, nv}, qd.options());
+  AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_fk_vjp", [&] {
+    const auto m = view_model<scalar_t>(ints, reals);
+    auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
+    fk_vjp_kernel<scalar_t>(m, N, P(R_), P(Rr_), P(pr_), P(vp_), P(ap_), P(qd), P(gR_), P(gp_), P(gv_), P(ga_),
+                            P(gq), P(gqd), P(gqdd));
+  });
+  return {gq, gqd, gqdd};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> dynamics_vjp(
+    const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& Rr, const at::Tensor& pr,
+    const at::Tensor& v, const at::Tensor& vp, const at::Tensor& ap, const at::Tensor& fj, const at::Tensor& qd_,
+    const std::optional<at::Tensor>& g_tau, const std::optional<at::Tensor>& g_F) {
+  const char* fn = "torch_cmtm.dynamics_vjp";
+  const int64_t N = der::check_qd(ints, reals, qd_, fn);
+  const int64_t nb = ints.data_ptr<int64_t>()[0], nv = ints.data_ptr<int64_t>()[1];
+  at::Tensor qd = check_joint_input(qd_, fn, "qd", N, nv, reals);
+  at::Tensor Rr_ = der::check_state(Rr, fn, "Rr", N, nb, {3, 3}, reals);
+  at::Tensor pr_ = der::check_state(pr, fn, "pr", N, nb, {3}, reals);
+  at::Tensor v_ = der::check_state(v, fn, "v", N, nb, {6}, reals);
+  at::Tensor vp_ = der::check_state(vp, fn, "vp", N, nb, {6}, reals);
+  at::Tensor ap_ = der::check_state(ap, fn, "ap", N, nb, {6}, reals);
+  at::Tensor fj_ = der::check_state(fj, fn, "fj", N, nb, {6}, reals);
+  at::Tensor gt, gF;
+  if (g_tau.has_value()) gt = check_joint_input(*g_tau, fn, "g_tau", N, nv, reals);
+  if (g_F.has_value()) gF = check_joint_input(*g_F, fn, "g_F", N, 6, reals);
+  at::Tensor gq = at::empty({N, nv}, qd.options()), gqd = at::empty({N, nv}, qd.options()),
+             gqdd = at::empty({N, nv}, qd.options());
+  AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_dynamics_vjp", [&] {
+    const auto m = view_model<scalar_t>(ints, reals);
+    auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
+    dynamics_vjp_kernel<scalar_t>(m, N, P(Rr_), P(pr_), P(v_), P(vp_), P(ap_), P(fj_), P(qd),
+                                  gt.defined() ? P(gt) : nullptr, gF.defined() ? P(gF) : nullptr, 6, P(gq),
+                                  P(gqd), P(gqdd));
+  });
+  return {gq, gqd, gqdd};
+}
+
+}  // namespace
+}  // namespace tcm
+
+TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
+  m.def("fk_vjp(Tensor ints, Tensor reals, Tensor R, Tensor Rr, Tensor pr, Tensor vp, Tensor ap, Tensor qd, "
+        "Tensor gR, Tensor gp, Tensor gv, Tensor ga) -> (Tensor, Tensor, Tensor)");
+  m.def("dynamics_vjp(Tensor ints, Tensor reals, Tensor Rr, Tensor pr, Tensor v, Tensor vp, Tensor ap, "
+        "Tensor fj, Tensor qd, Tensor? g_tau, Tensor? g_F) -> (Tensor, Tensor, Tensor)");
+}
+
+TORCH_LIBRARY_IMPL(torch_cmtm, CPU, m) {
+  m.impl("fk_vjp", &tcm::fk_vjp);
+  m.impl("dynamics_vjp", &tcm::dynamics_vjp);
+}
