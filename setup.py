@@ -25,7 +25,7 @@ def _ext_modules():
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise RuntimeError(
             "torch_cmtm's C++ extension is built against the installed torch: install torch first "
-            "(e.g. pip install torch==2.13.0   # the CPU build; pin it), then run "
+            "(pip install torch==2.13.0, the CPU build), then run "
             "pip install --no-build-isolation -e . (or set TORCH_CMTM_NO_EXT=1 for a pure-torch install)"
         ) from e
     os.environ.setdefault("MAX_JOBS", "2")
