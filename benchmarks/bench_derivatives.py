@@ -23,7 +23,6 @@ sys.path.insert(0, os.path.join(os.path.dirname(HERE), "tests"))
 
 import torch_cmtm as tc  # noqa: E402
 from torch_cmtm import _cpp_derivatives as cd, backend  # noqa: E402
-from torch_cmtm.validation import check_state, gravity_acc  # noqa: E402
 
 import oracles  # noqa: E402
 
@@ -41,29 +40,12 @@ def best(f, reps=5, warm=1):
     return min(ts)
 
 
-def cpp_jacobians(m, q, qd, qdd):
-    """What inverse_dynamics_jacobians computes once it dispatches to the C++ kernel."""
-    m, q, qd, qdd = check_state(m, "bench", q, qd, qdd)
-    bs, fr = backend.forward_states(m, q, qd, qdd, gravity_acc(m, None, q), with_forces=True)
-    dtau, _ = cd.dynamics_jacobians(m, bs, fr, qd)
-    return dtau[..., 0, :, :], dtau[..., 1, :, :], dtau[..., 2, :, :]
-
-
-def _cpp_dynamics_vjp(m, bs, fr, qd, g_tau, g_F):
-    if backend.uses_cpp(qd) and cd.available():
-        return cd.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
-    return backend.der.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
-
-
 def main():
     torch.set_num_threads(1)
     if not cd.available():
         sys.exit("the C++ derivative kernels are not built (torch_cmtm._cpp_derivatives.available() is False)")
     import pinocchio as pin
 
-    dispatch_ok = "_cpp_derivatives" in open(backend.__file__).read()
-    if not dispatch_ok:  # the lead's integration is pending: use the proposed dispatch line for (b)
-        backend.dynamics_vjp = _cpp_dynamics_vjp
     m, pm = oracles.load_pair("talos")
     pdata = pm.createData()
     qn, qdn, qddn = oracles.random_state(m, B, seed=0)
@@ -71,7 +53,7 @@ def main():
     pst = [oracles.to_pin(m, pm, qn[i], qdn[i], qddn[i]) for i in range(B)]
     P = oracles.v_perm(m, pm)
     print(f"Talos floating base: nb={m.nb}, nv={m.nv}, float64, batch {B}, threads 1"
-          f"{'' if dispatch_ok else ' (backend.dynamics_vjp patched to the C++ VJP: integration pending)'}")
+          f", C++ extension: {backend.uses_cpp(q)}")
 
     # ---- (a) full Jacobians ----------------------------------------------------------------------------
     def pin_jac():
@@ -79,19 +61,17 @@ def main():
             pin.computeRNEADerivatives(pm, pdata, a, v, ac)
 
     with torch.no_grad():
-        J = cpp_jacobians(m, q, qd, qdd)
+        J = tc.inverse_dynamics_jacobians(m, q, qd, qdd)
     # agreement on the first states (the test-suite checks this properly)
     err = 0.0
     for i in range(3):
         dq, dv, _ = pin.computeRNEADerivatives(pm, pdata, *pst[i])
         err = max(err, np.abs(J[0][i].numpy() - dq[np.ix_(P, P)]).max() / np.abs(dq).max(),
                   np.abs(J[1][i].numpy() - dv[np.ix_(P, P)]).max() / np.abs(dv).max())
-    t_cpp = best(lambda: cpp_jacobians(m, q, qd, qdd)) / B * 1e6
-    t_api = best(lambda: tc.inverse_dynamics_jacobians(m, q, qd, qdd), reps=2) / B * 1e6
+    t_cpp = best(lambda: tc.inverse_dynamics_jacobians(m, q, qd, qdd)) / B * 1e6
     t_pin = best(pin_jac) / B * 1e6
     print("\n(a) full torque Jacobians (dtau/dq, dtau/dqd, M)             us/state   ratio to Pinocchio")
-    print(f"  torch_cmtm C++ (forward + jacobians.cpp)                 {t_cpp:9.2f}   {t_cpp / t_pin:6.2f}x")
-    print(f"  torch_cmtm.inverse_dynamics_jacobians (as dispatched now) {t_api:9.2f}   {t_api / t_pin:6.2f}x")
+    print(f"  torch_cmtm.inverse_dynamics_jacobians                     {t_cpp:9.2f}   {t_cpp / t_pin:6.2f}x")
     print(f"  pinocchio.computeRNEADerivatives loop                    {t_pin:9.2f}   1.00x")
     print(f"  max relative difference to Pinocchio (3 states): {err:.1e}")
 
@@ -139,16 +119,16 @@ def main():
     t_tw = best(twin, reps=2) / B * 1e6
     t_fd = best(fd, reps=1, warm=0) / B * 1e6
     t_pg = best(pin_grad) / B * 1e6
-    print("\n(b) inverse_dynamics + backward of (tau**2).sum()              us/state   ratio to Pinocchio")
+    print("\n(b) inverse_dynamics + backward of (tau**2).sum()   us/state   ratio to Pinocchio's computeRNEADerivatives loop")
     for name, t in (("analytic (C++ forward + C++ VJP)", t_an), ("autograd twin", t_tw),
                     ("central finite differences (C++ rnea)", t_fd), ("Pinocchio rnea+RNEADerivatives loop", t_pg)):
-        print(f"  {name:<56} {t:9.2f}   {t / t_pg:6.2f}x")
+        print(f"  {name:<56} {t:9.2f}   {t / t_pin:6.2f}x")
     print(f"  analytic speed-up over the twin: {t_tw / t_an:.1f}x;  rel. diff analytic vs twin {e_twin:.1e}, "
           f"vs FD (qd, qdd) {e_fd:.1e}")
 
     # ---- (c) threads ----------------------------------------------------------------------------------
     print("\n(c) two threads vs one, batch 512                               1 thread   2 threads  speed-up")
-    for name, f in (("full Jacobians (C++)", lambda: cpp_jacobians(m, q, qd, qdd)), ("forward + VJP (analytic)", grad_once)):
+    for name, f in (("full Jacobians", lambda: tc.inverse_dynamics_jacobians(m, q, qd, qdd)), ("forward + VJP (analytic)", grad_once)):
         torch.set_num_threads(1)
         t1 = best(f, reps=7) / B * 1e6
         torch.set_num_threads(2)

@@ -18,37 +18,9 @@ void forward_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, c
   const int64_t nb = m.nb, nv = m.nv;
   at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
     for (int64_t n = begin; n < end; ++n) {
-      const T *qn = q + n * nv, *qdn = qd + n * nv, *qddn = qdd + n * nv, *ban = ba + n * ba_stride;
-      T *Rn = R + n * nb * 9, *pn = p + n * nb * 3, *Rrn = Rr + n * nb * 9, *prn = pr + n * nb * 3;
-      T *vn = v + n * nb * 6, *an = a + n * nb * 6, *vpn = vp + n * nb * 6, *apn = ap + n * nb * 6;
-      for (int64_t b = 0; b < nb; ++b) {
-        const int64_t s = m.q_start[b], par = m.parent[b];
-        T *Rb = Rn + 9 * b, *pb = pn + 3 * b, *Rrb = Rrn + 9 * b, *prb = prn + 3 * b;
-        joint_transform(m, b, qn + s, Rrb, prb);
-        if (par < 0) {
-          sm::copy9(Rrb, Rb);
-          sm::copy3(prb, pb);
-          body_motion(m, b, Rrb, prb, static_cast<const T*>(nullptr), ban, qdn + s, qddn + s, vpn + 6 * b,
-                      apn + 6 * b, vn + 6 * b, an + 6 * b);
-        } else {
-          T t[3];
-          sm::mm3(Rn + 9 * par, Rrb, Rb);
-          sm::mv3(Rn + 9 * par, prb, t);
-          for (int i = 0; i < 3; ++i) pb[i] = pn[3 * par + i] + t[i];
-          body_motion(m, b, Rrb, prb, vn + 6 * par, an + 6 * par, qdn + s, qddn + s, vpn + 6 * b,
-                      apn + 6 * b, vn + 6 * b, an + 6 * b);
-        }
-      }
-      if (f == nullptr) continue;
-      T *fn = f + n * nb * 6, *fjn = fj + n * nb * 6;
-      for (int64_t b = 0; b < nb; ++b) {
-        body_force(m, b, vn + 6 * b, an + 6 * b, fn + 6 * b);
-        sm::copy6(fn + 6 * b, fjn + 6 * b);
-      }
-      for (int64_t b = nb - 1; b > 0; --b) {  // children before parents (dynamics.body_forces)
-        const int64_t par = m.parent[b];
-        if (par >= 0) sm::add_transform_force(Rrn + 9 * b, prn + 3 * b, fjn + 6 * b, fjn + 6 * par);
-      }
+      const int64_t o9 = n * nb * 9, o3 = n * nb * 3, o6 = n * nb * 6;
+      forward_sample(m, q + n * nv, qd + n * nv, qdd + n * nv, ba + n * ba_stride, R + o9, p + o3, Rr + o9, pr + o3,
+                     v + o6, a + o6, vp + o6, ap + o6, f ? f + o6 : nullptr, f ? fj + o6 : nullptr);
     }
   });
 }

@@ -130,4 +130,41 @@ inline void body_force(const FlatModel<T>& m, int64_t b, const T* v, const T* a,
   for (int i = 0; i < 6; ++i) f[i] = Ma[i] - c[i];
 }
 
+// One sample of the forward pass (kinematics.body_states, then dynamics.body_forces when fj is not
+// null): relative poses Rr/pr, twists v, accelerations a, the parent's motion vp/ap seen in each body,
+// world poses when R/p are not null, inertial forces when f is not null (fj needs them: f may be null
+// only if the caller does not want them kept). Arrays are nb x {9, 3, 6} for this sample.
+template <typename T>
+inline void forward_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* qdd, const T* ba, T* R, T* p,
+                           T* Rr, T* pr, T* v, T* a, T* vp, T* ap, T* f, T* fj) {
+  const int64_t nb = m.nb;
+  for (int64_t b = 0; b < nb; ++b) {
+    const int64_t s = m.q_start[b], par = m.parent[b];
+    T *Rrb = Rr + 9 * b, *prb = pr + 3 * b;
+    joint_transform(m, b, q + s, Rrb, prb);
+    if (R != nullptr) {
+      if (par < 0) {
+        sm::copy9(Rrb, R + 9 * b);
+        sm::copy3(prb, p + 3 * b);
+      } else {
+        T t[3];
+        sm::mm3(R + 9 * par, Rrb, R + 9 * b);
+        sm::mv3(R + 9 * par, prb, t);
+        for (int i = 0; i < 3; ++i) p[3 * b + i] = p[3 * par + i] + t[i];
+      }
+    }
+    body_motion(m, b, Rrb, prb, par < 0 ? static_cast<const T*>(nullptr) : v + 6 * par,
+                par < 0 ? ba : a + 6 * par, qd + s, qdd + s, vp + 6 * b, ap + 6 * b, v + 6 * b, a + 6 * b);
+  }
+  if (fj == nullptr) return;
+  for (int64_t b = 0; b < nb; ++b) {
+    body_force(m, b, v + 6 * b, a + 6 * b, fj + 6 * b);
+    if (f != nullptr) sm::copy6(fj + 6 * b, f + 6 * b);
+  }
+  for (int64_t b = nb - 1; b > 0; --b) {  // children before parents (dynamics.body_forces)
+    const int64_t par = m.parent[b];
+    if (par >= 0) sm::add_transform_force(Rr + 9 * b, pr + 3 * b, fj + 6 * b, fj + 6 * par);
+  }
+}
+
 }  // namespace tcm

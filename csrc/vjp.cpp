@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "derivatives.h"
+#include "recursion.h"
 
 namespace tcm {
 namespace {
@@ -53,45 +54,98 @@ void fk_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* R, const T* Rr, co
 // with D^T lambda = -[lambda ^.] (M v) + M [v .] lambda, the [f ^.] term K^T [B lambda_p .]^T f_b^{p(b)},
 // then the shared sweep.
 template <typename T>
+inline void dynamics_vjp_sample(const FlatModel<T>& m, const T* Rrn, const T* prn, const T* vn, const T* vpn,
+                                const T* apn, const T* fjn, const T* qdn, const T* gtn, const T* gFn, T* scratch,
+                                T* gq, T* gqd, T* gqdd) {
+  const int64_t nb = m.nb;
+  T *lam = scratch, *uv = lam + 6 * nb, *uacc = uv + 6 * nb, *extra = uacc + 6 * nb;
+  for (int64_t b = 0; b < nb; ++b) {
+    const int64_t par = m.parent[b];
+    T lp[6], kg[6];
+    sm::inv_transform_motion(Rrn + 9 * b, prn + 3 * b, par < 0 ? gFn : lam + 6 * par, lp);
+    T* lb = lam + 6 * b;
+    if (m.nqj[b] && gtn != nullptr) {
+      K_times(m, b, gtn + m.q_start[b], kg);
+      for (int i = 0; i < 6; ++i) lb[i] = lp[i] + kg[i];
+    } else {
+      sm::copy6(lp, lb);
+    }
+    // rows of H_b contracted with lambda_b (Eqs. 19-20), and the [f ^.] term of Eq. (32)
+    const T* M = m.M(b);
+    T Mv[6], vl[6], MvL[6], c[6];
+    sm::mv6(M, vn + 6 * b, Mv);
+    sm::mv6(M, lb, uacc + 6 * b);  // M symmetric: lambda^T M = (M lambda)^T
+    sm::cross_motion(vn + 6 * b, lb, vl);
+    sm::mv6(M, vl, MvL);
+    sm::cross_force_dual(lb, Mv, c);
+    for (int i = 0; i < 6; ++i) uv[6 * b + i] = c[i] - MvL[i];  // -D^T lambda
+    sm::cross_force_dual(lp, fjn + 6 * b, extra + 6 * b);
+  }
+  der::state_sweep<T, false>(m, Rrn, prn, vpn, apn, qdn, nullptr, uv, uacc, extra, gq, gqd, gqdd);
+}
+
+template <typename T>
 void dynamics_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* Rr, const T* pr, const T* v, const T* vp,
                          const T* ap, const T* fj, const T* qd, const T* gtau, const T* gF, int64_t gF_stride,
                          T* gq, T* gqd, T* gqdd) {
   const int64_t nb = m.nb, nv = m.nv;
   at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
     std::vector<T> scratch(24 * nb);
-    T *lam = scratch.data(), *uv = lam + 6 * nb, *uacc = uv + 6 * nb, *extra = uacc + 6 * nb;
+    const T zero6[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
     for (int64_t n = begin; n < end; ++n) {
       const int64_t o6 = 6 * nb * n, o9 = 9 * nb * n, o3 = 3 * nb * n;
-      const T *Rrn = Rr + o9, *prn = pr + o3, *vn = v + o6, *fjn = fj + o6;
-      const T* gtn = gtau ? gtau + nv * n : nullptr;
-      const T zero6[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
-      const T* gFn = gF ? gF + gF_stride * n : zero6;
-      for (int64_t b = 0; b < nb; ++b) {
-        const int64_t par = m.parent[b];
-        T lp[6], kg[6];
-        sm::inv_transform_motion(Rrn + 9 * b, prn + 3 * b, par < 0 ? gFn : lam + 6 * par, lp);
-        T* lb = lam + 6 * b;
-        if (m.nqj[b] && gtn != nullptr) {
-          K_times(m, b, gtn + m.q_start[b], kg);
-          for (int i = 0; i < 6; ++i) lb[i] = lp[i] + kg[i];
-        } else {
-          sm::copy6(lp, lb);
-        }
-        // rows of H_b contracted with lambda_b (Eqs. 19-20), and the [f ^.] term of Eq. (32)
-        const T* M = m.M(b);
-        T Mv[6], vl[6], MvL[6], c[6];
-        sm::mv6(M, vn + 6 * b, Mv);
-        sm::mv6(M, lb, uacc + 6 * b);  // M symmetric: lambda^T M = (M lambda)^T
-        sm::cross_motion(vn + 6 * b, lb, vl);
-        sm::mv6(M, vl, MvL);
-        sm::cross_force_dual(lb, Mv, c);
-        for (int i = 0; i < 6; ++i) uv[6 * b + i] = c[i] - MvL[i];  // -D^T lambda
-        sm::cross_force_dual(lp, fjn + 6 * b, extra + 6 * b);
-      }
-      der::state_sweep<T, false>(m, Rrn, prn, vp + o6, ap + o6, qd + nv * n, nullptr, uv, uacc, extra,
-                                 gq + nv * n, gqd + nv * n, gqdd + nv * n);
+      dynamics_vjp_sample(m, Rr + o9, pr + o3, v + o6, vp + o6, ap + o6, fj + o6, qd + nv * n,
+                          gtau ? gtau + nv * n : nullptr, gF ? gF + gF_stride * n : zero6, scratch.data(),
+                          gq + nv * n, gqd + nv * n, gqdd + nv * n);
     }
   });
+}
+
+// rnea_vjp: the same VJP, recomputing the forward states of each sample into a per-chunk scratch
+// (checkpointing): the autograd Function then saves only (q, qd, qdd) and the forward is the fused rnea.
+template <typename T>
+void rnea_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
+                     int64_t ba_stride, const T* gtau, const T* gF, T* gq, T* gqd, T* gqdd) {
+  const int64_t nb = m.nb, nv = m.nv;
+  at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
+    std::vector<T> buf(66 * nb);
+    T *Rr = buf.data(), *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb, *vp = a + 6 * nb, *ap = vp + 6 * nb,
+      *fj = ap + 6 * nb, *scratch = fj + 6 * nb;
+    const T zero6[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
+    for (int64_t n = begin; n < end; ++n) {
+      forward_sample<T>(m, q + nv * n, qd + nv * n, qdd + nv * n, ba + ba_stride * n, nullptr, nullptr, Rr, pr, v,
+                        a, vp, ap, nullptr, fj);
+      dynamics_vjp_sample(m, Rr, pr, v, vp, ap, fj, qd + nv * n, gtau ? gtau + nv * n : nullptr,
+                          gF ? gF + 6 * n : zero6, scratch, gq + nv * n, gqd + nv * n, gqdd + nv * n);
+    }
+  });
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> rnea_vjp(const at::Tensor& ints, const at::Tensor& reals,
+                                                        const at::Tensor& q_, const at::Tensor& qd_,
+                                                        const at::Tensor& qdd_, const at::Tensor& base_acc_,
+                                                        const std::optional<at::Tensor>& g_tau,
+                                                        const std::optional<at::Tensor>& g_F) {
+  const char* fn = "torch_cmtm.rnea_vjp";
+  const int64_t N = check_q(ints, reals, q_, fn);
+  const int64_t nv = ints.data_ptr<int64_t>()[1];
+  at::Tensor q = q_.contiguous();
+  at::Tensor qd = check_joint_input(qd_, fn, "qd", N, nv, reals);
+  at::Tensor qdd = check_joint_input(qdd_, fn, "qdd", N, nv, reals);
+  int64_t bas = 0;
+  at::Tensor ba = check_base_acc(base_acc_, fn, N, reals, &bas);
+  at::Tensor gt, gF;
+  if (g_tau.has_value()) gt = check_joint_input(*g_tau, fn, "g_tau", N, nv, reals);
+  if (g_F.has_value()) gF = check_joint_input(*g_F, fn, "g_F", N, 6, reals);
+  at::Tensor gq = at::empty({N, nv}, qd.options()), gqd = at::empty({N, nv}, qd.options()),
+             gqdd = at::empty({N, nv}, qd.options());
+  AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_rnea_vjp", [&] {
+    const auto m = view_model<scalar_t>(ints, reals);
+    auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
+    rnea_vjp_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, gt.defined() ? P(gt) : nullptr,
+                              gF.defined() ? P(gF) : nullptr, P(gq), P(gqd), P(gqdd));
+  });
+  return {gq, gqd, gqdd};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> fk_vjp(const at::Tensor& ints, const at::Tensor& reals,
@@ -161,9 +215,12 @@ TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
         "Tensor gR, Tensor gp, Tensor gv, Tensor ga) -> (Tensor, Tensor, Tensor)");
   m.def("dynamics_vjp(Tensor ints, Tensor reals, Tensor Rr, Tensor pr, Tensor v, Tensor vp, Tensor ap, "
         "Tensor fj, Tensor qd, Tensor? g_tau, Tensor? g_F) -> (Tensor, Tensor, Tensor)");
+  m.def("rnea_vjp(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc, Tensor? g_tau, "
+        "Tensor? g_F) -> (Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(torch_cmtm, CPU, m) {
   m.impl("fk_vjp", &tcm::fk_vjp);
   m.impl("dynamics_vjp", &tcm::dynamics_vjp);
+  m.impl("rnea_vjp", &tcm::rnea_vjp);
 }

@@ -54,6 +54,25 @@ VIA_TOL = 1e-3  # m: the via point is met to 1 mm
 
 # ------------------------------------------------------------------------------------------------------
 # model, obstacles, geometry
+def check_gradient_backend(model: tc.Model, mode: str = "analytic") -> str:
+    """Probe torch_cmtm's gradient mode on a tiny batch; fall back to the pure-autograd twin (same
+    recursions, differentiated by autograd) if the analytic backward fails to run here."""
+    from torch_cmtm import backend
+    backend.set_gradient_mode(mode)
+    q = torch.randn(2, 15, dtype=torch.float64, requires_grad=True)
+    try:
+        tc.inverse_dynamics(model, q, q * 0.5, q * 0.2).square().sum().backward()
+        if not torch.isfinite(q.grad).all():
+            raise RuntimeError("non-finite gradient")
+        return mode
+    except Exception as e:  # noqa: BLE001
+        if mode == "autograd":
+            raise
+        print(f"warning: analytic gradients unavailable ({type(e).__name__}: {e}); using autograd", flush=True)
+        backend.set_gradient_mode("autograd")
+        return "autograd"
+
+
 def build_model(dtype=torch.float64) -> tc.Model:
     """``models/spherical_arm.xml`` through ``load_mjcf`` when present, else the same arm by the builder."""
     if os.path.exists(MJCF_PATH):
@@ -300,7 +319,7 @@ def _loop_holonomy(model, s0: torch.Tensor, coef: torch.Tensor, duration: float,
 
 
 def design_loop(model, s0: np.ndarray, H_target: np.ndarray, duration: float, harmonics: int = 2,
-                iters: int = 100, seed: int = 0):
+                iters: int = 150, seed: int = 0):
     """Shape-loop coefficients whose zero-momentum holonomy is ``H_target`` (the falling-cat turn),
     keeping joints 2..5 in the obstacle-free ball (|p| <= 0.285 m) and 0.105 m apart."""
     g = torch.Generator().manual_seed(seed)
@@ -333,7 +352,7 @@ def design_loop(model, s0: np.ndarray, H_target: np.ndarray, duration: float, ha
 
 
 def zero_momentum_path(model, n_per_s: int = 400, fold: float = math.radians(72.0),
-                       windows=((0.0, 0.16), (0.09, 0.24)), seed: int = 0, verbose: bool = False):
+                       windows=((0.0, 0.21), (0.11, 0.28)), seed: int = 0, verbose: bool = False):
     """The initial trajectory (t, q) on ``2 n_per_s + 1`` samples: in each second fold (zero momentum by
     joint 5), turn by a shape loop of zero momentum (the base follows the connection; the loop is solved
     for the 90 degree holonomy), unfold (the fold mirrored in time)."""
@@ -352,11 +371,11 @@ def zero_momentum_path(model, n_per_s: int = 400, fold: float = math.radians(72.
         Rend = bases[ph + 1] @ fold_rel[-1, 0]
         Ht = Rstart.T @ Rend
         best = None
-        for trial in range(3):
+        for trial in range(6):
             coef, err, pen = design_loop(model, s0, Ht, dur, seed=seed + 7 * trial + ph)
-            if best is None or err + pen < best[1] + best[2]:
+            if best is None or err + 10 * pen < best[1] + 10 * best[2]:
                 best = (coef, err, pen)
-            if err < 2e-3 and pen < 1e-4:
+            if err < 2e-2 and pen < 1e-4:
                 break
         coef, err, pen = best
         info.append((err, pen))
@@ -377,17 +396,20 @@ def zero_momentum_path(model, n_per_s: int = 400, fold: float = math.radians(72.
         qdz = torch.cat((torch.zeros(n_turn, 3, dtype=torch.float64), w.reshape(-1, 12)), -1)
         psi1 = _compensating_rate(model, qz, qdz, 0).numpy()
         off_grid, _ = _loop_offsets(torch.as_tensor(np.arange(n_turn + 1) / n_turn), coef)
-        R1 = Rstart.copy()
+        R1s = [Rstart.copy()]
+        dtt = dur / n_turn
+        for k in range(n_turn):
+            R1s.append(R1s[-1] @ _rot_axis(psi1[k], dtt))
+        # spread the loop's small holonomy residual smoothly over the turn (instead of a jump)
+        resid = _log(R1s[-1].T @ Rend)
+        R1s = [R @ _rot_axis(resid, _smooth(k / n_turn)) for k, R in enumerate(R1s)]
         i0 = ph * n_per_s
         for i in range(nf + 1):  # fold
             q_all[i0 + i, :3] = _log(bases[ph] @ fold_rel[i, 0])
             q_all[i0 + i, 3:] = so3.log(torch.as_tensor(fold_rel[i, 1:])).reshape(12).numpy()
-        dtt = dur / n_turn
         for k in range(n_turn + 1):  # turn
-            q_all[i0 + nf + k, :3] = _log(R1)
+            q_all[i0 + nf + k, :3] = _log(R1s[k])
             q_all[i0 + nf + k, 3:] = s0 + off_grid[k].numpy()
-            if k < n_turn:
-                R1 = R1 @ _rot_axis(psi1[k], dtt)
         for i in range(nf + 1):  # unfold: the fold mirrored in time
             j = i0 + n_per_s - i
             q_all[j, :3] = _log(bases[ph + 1] @ fold_rel[i, 0])
@@ -421,8 +443,8 @@ def end_configuration() -> np.ndarray:
 class ArmProblem:
     """The section-3.1 problem on a time grid: B-spline of rotation vectors, constraint evaluation."""
 
-    def __init__(self, model, n_ctrl=48, n_samples=201, batch=1, margins=(0.03, 0.003, 0.01), dtype=torch.float64,
-                 starts=None):
+    def __init__(self, model, n_ctrl=96, n_samples=401, batch=1, margins=(0.03, 0.003, 0.01), dtype=torch.float64,
+                 init_paths=None):
         self.model = model
         self.dtype = dtype
         q_end = torch.tensor(end_configuration(), dtype=dtype)
@@ -433,9 +455,11 @@ class ArmProblem:
         self.set_grid(n_samples)
         self.segs = torch.tensor(hoop_segments(), dtype=dtype)
         self.m_tau, self.m_clear, self.m_self = margins
-        tfit = np.linspace(0.0, T_END, 801)
-        starts = starts if starts is not None else [dict()]
-        Y = np.stack([initial_path(tfit, **starts[i % len(starts)]) for i in range(batch)])
+        if init_paths is None:  # the kinematic path (rigid turn): right topology, large base torque
+            tfit = np.linspace(0.0, T_END, 801)
+            init_paths = [(tfit, initial_path(tfit))]
+        tfit = init_paths[0][0]
+        Y = np.stack([init_paths[i % len(init_paths)][1] for i in range(batch)])
         self.spline.fit_(torch.tensor(tfit, dtype=dtype), torch.tensor(Y, dtype=dtype))
 
     def set_grid(self, n_samples):
@@ -626,12 +650,15 @@ def main(argv=None):
     ap.add_argument("--method", choices=("penalty", "al"), default="penalty")
     ap.add_argument("--iters", type=int, default=200, help="L-BFGS iterations per outer iteration")
     ap.add_argument("--outer", type=int, default=12, help="max outer (penalty update) iterations")
-    ap.add_argument("--starts", type=int, default=2, help="starts solved as one batch")
-    ap.add_argument("--samples", type=int, default=201, help="time samples used by the optimiser (odd)")
-    ap.add_argument("--n-ctrl", type=int, default=48)
+    ap.add_argument("--starts", type=int, default=1, help="starts solved as one batch")
+    ap.add_argument("--samples", type=int, default=401, help="time samples used by the optimiser (odd)")
+    ap.add_argument("--n-ctrl", type=int, default=96)
+    ap.add_argument("--init-cache", default=None, help="cache the initial trajectories as PREFIX.<i>.npz")
     ap.add_argument("--quick", action="store_true", help="short run for tests")
     ap.add_argument("--fd-gradient", action="store_true", help="time an FD gradient against autograd")
     ap.add_argument("--no-mujoco", action="store_true")
+    ap.add_argument("--gradient-mode", choices=("analytic", "autograd"), default="analytic",
+                    help="torch_cmtm's analytic backward (default) or the autograd twin")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -641,21 +668,40 @@ def main(argv=None):
         args.starts = min(args.starts, 1)
 
     model = build_model()
-    start_opts = [dict(), dict(windows=((0.0, 0.35), (0.2, 0.45), (0.35, 0.65))), dict(fold=math.radians(75)),
-                  dict(windows=((0.0, 0.3), (0.15, 0.4), (0.25, 0.75)))]
-    prob = ArmProblem(model, n_ctrl=args.n_ctrl, n_samples=args.samples, batch=args.starts, starts=start_opts)
+    grad_mode = check_gradient_backend(model, args.gradient_mode)
+    print(f"gradients: {grad_mode}")
+    paths = []
+    for i in range(args.starts):
+        cache = None if args.init_cache is None else f"{args.init_cache}.{i}.npz"
+        if cache and os.path.exists(cache):
+            z = np.load(cache)
+            paths.append((z["t"], z["q"]))
+            continue
+        t_i = time.perf_counter()
+        tt, qq, _ = zero_momentum_path(model, seed=args.seed + 100 * i, verbose=True)
+        print(f"initial trajectory {i}: {time.perf_counter() - t_i:.1f} s")
+        paths.append((tt, qq))
+        if cache:
+            np.savez(cache, t=tt, q=qq)
+    prob = ArmProblem(model, n_ctrl=args.n_ctrl, n_samples=args.samples, batch=args.starts, init_paths=paths)
+    with torch.no_grad():
+        _, g0 = prob.fun()
+    print("initial worst scaled violations:", {k: round(float(v.max()), 3) for k, v in g0.items()})
 
     t0 = time.perf_counter()
     solver = penalty_method if args.method == "penalty" else augmented_lagrangian
     w0 = dict(via=1e2, tau_base=1e-2, tau_joints=1.0, obstacle=1e4, self=1e4)
     kw = dict(weight0=w0) if args.method == "penalty" else dict(rho0=w0)
+    def show(it, rec):
+        if args.no_progress:
+            print(f"  outer {it}: t {rec['time']:.0f} s, worst " +
+                  ", ".join(f"{k} {float(v.min()):.3g}" for k, v in rec["violations"].items()), flush=True)
+
     res = solver(prob.fun, [prob.spline.free], batch_shape=(args.starts,), tol=1e-3, max_outer=args.outer,
-                 inner_iters=args.iters, progress=not args.no_progress, **kw)
+                 inner_iters=args.iters, progress=not args.no_progress, callback=show, **kw)
     solve_time = time.perf_counter() - t0
     print(f"solve: {solve_time:.1f} s, {res.n_outer} outer iterations, {res.n_evals} evaluations, "
           f"converged {res.converged.tolist()}, worst scaled violation {res.violation.tolist()}")
-    for h_i, h in enumerate(res.history):
-        print(f"  outer {h_i}: cost {h['cost'].tolist()}  violation {h['violation'].tolist()}")
     best = int(torch.argmin(torch.where(res.converged, res.cost, res.cost + 1e6 + res.violation)))
 
     t_out = torch.linspace(0.0, T_END, 401, dtype=prob.dtype)

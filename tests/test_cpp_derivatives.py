@@ -89,6 +89,53 @@ def test_vjps_match_reference(name, dtype):
 
 @pytest.mark.parametrize("name", ROBOTS)
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_recomputing_rnea_vjp_matches_reference(name, dtype):
+    """The checkpointed VJP (states recomputed per sample in C++) equals the reference from saved states."""
+    for shape in SHAPES:
+        m0 = _model(name)
+        n = int(np.prod(shape)) if shape else 1
+        q, qd, qdd = (torch.tensor(x, dtype=dtype).reshape(tuple(shape) + (-1,))
+                      for x in oracles.random_state(m0, n, seed=3))
+        m = m0.to(dtype)
+        ba = torch.tensor([0.3, -0.2, 9.81, 0, 0, 0], dtype=dtype)
+        bs = body_states(m, q, qd, qdd, ba.expand(tuple(shape) + (6,)))
+        fr = dyn.body_forces(m, bs)
+        g = torch.Generator().manual_seed(2)
+        gt = torch.randn(qd.shape, generator=g, dtype=torch.float64).to(dtype)
+        gF = torch.randn(tuple(shape) + (6,), generator=g, dtype=torch.float64).to(dtype)
+        for a, b in [(gt, gF), (gt, None), (None, gF)]:
+            ref = der.dynamics_vjp(m, bs, fr, qd, a, b)
+            out = cd.rnea_vjp(m, q, qd, qdd, ba, a, b)
+            for x, y in zip(out, ref):
+                assert x.shape == y.shape and x.dtype == dtype
+                _close(x, y, TOL[dtype])
+
+
+def test_public_gradients_equal_on_both_backends():
+    """What users see: gradients through inverse_dynamics/external_wrench, C++ path vs pure torch."""
+    import torch_cmtm as tc
+    m = _model("talos")
+    q, qd, qdd = (torch.tensor(x) for x in oracles.random_state(m, 4, seed=4))
+
+    def grads():
+        a, b, c = (x.clone().requires_grad_() for x in (q, qd, qdd))
+        loss = tc.inverse_dynamics(m, a, b, c).square().sum() + tc.external_wrench(m, a, b, c).sin().sum()
+        return torch.autograd.grad(loss, (a, b, c))
+
+    ref_backend = tc.get_backend()
+    try:
+        tc.set_backend("cpp")
+        g_cpp = grads()
+        tc.set_backend("torch")
+        g_torch = grads()
+    finally:
+        tc.set_backend(ref_backend)
+    for x, y in zip(g_cpp, g_torch):
+        _close(x, y, 1e-12)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_jacobians_match_reference(name, dtype):
     for shape in SHAPES:
         m, bs, fr, qd = _states(_model(name), shape, dtype, seed=10 + len(shape))

@@ -129,6 +129,23 @@ def dynamics_vjp(model: Model, bs, fr, qd: torch.Tensor, g_tau: Optional[torch.T
     return tuple(o.reshape(batch + (model.nv,)) for o in out)
 
 
+def rnea_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
+             g_tau: Optional[torch.Tensor], g_F: Optional[torch.Tensor]):
+    """:func:`dynamics_vjp` from the inputs: each sample's forward states are recomputed in a scratch
+    buffer (checkpointing), so the autograd Function saves only (q, qd, qdd). Each result is (..., nv)."""
+    fn = "torch_cmtm rnea_vjp"
+    _need()
+    batch, dt = tuple(q.shape[:-1]), q.dtype
+    F = lambda name, x, inner: _flat(fn, name, x, batch, inner, dt)
+    ints, reals = flat_model(model, dt)
+    ba = _cpp._base_acc(fn, base_acc, batch, math.prod(batch))
+    gt = None if g_tau is None else F("g_tau", g_tau, (model.nv,))
+    gF = None if g_F is None else F("g_F", g_F, (6,))
+    out = torch.ops.torch_cmtm.rnea_vjp(ints, reals, F("q", q, (model.nq,)), F("qd", qd, (model.nv,)),
+                                        F("qdd", qdd, (model.nv,)), ba.detach(), gt, gF)
+    return tuple(o.reshape(batch + (model.nv,)) for o in out)
+
+
 def dynamics_jacobians(model: Model, bs, fr, qd: torch.Tensor):
     """Full Jacobians of tau (Eq. 38) and F_ex (Eq. 41) w.r.t. (dq tangent, qd, qdd) by Eq. (33)'s recursion:
     ``(dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``, the leading 3 indexing dq, dqd, dqdd."""

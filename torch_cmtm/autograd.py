@@ -86,6 +86,7 @@ class KinematicsFn(torch.autograd.Function):
     def setup_context(ctx, inputs, output):
         q, qd, qdd, model, base_acc = inputs
         ctx.model = model
+        ctx.set_materialize_grads(False)  # unused outputs get no zero-filled grads
         ctx.mark_non_differentiable(*output[2:4], *output[6:8])
         ctx.save_for_backward(q, qd, *output)
 
@@ -101,13 +102,23 @@ class KinematicsFn(torch.autograd.Function):
 
 
 class DynamicsFn(torch.autograd.Function):
-    """(q, qd, qdd) -> (tau, F_ex) with the base acceleration ``[-g; 0]`` (not differentiated)."""
+    """(q, qd, qdd) -> (tau, F_ex) with the base acceleration ``[-g; 0]`` (not differentiated).
+
+    ``which`` ("tau", "wrench" or "both") says which outputs the caller uses. On the C++ path the forward
+    is the fused recursion and the backward recomputes the states per sample (nothing but the inputs is
+    saved); on the torch path the forward states are saved for the backward.
+    """
 
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(q, qd, qdd, model, base_acc):
-        bs, fr = _forward_impl().forward_states(model, q, qd, qdd, base_acc, with_forces=True)
+    def forward(q, qd, qdd, model, base_acc, which):
+        impl = _forward_impl()
+        if impl.fused_dynamics_ok(q, qd, qdd):
+            tau = impl._cpp.rnea(model, q, qd, qdd, base_acc) if which != "wrench" else q.new_empty(0)
+            F = impl._cpp.external_wrench(model, q, qd, qdd, base_acc) if which != "tau" else q.new_empty(0)
+            return (tau, F)
+        bs, fr = impl.forward_states(model, q, qd, qdd, base_acc, with_forces=True)
         from .algorithms.dynamics import external_wrench_from, torques_from
         tau = torques_from(model, fr.fj)
         F = external_wrench_from(model, bs, fr.fj)
@@ -115,17 +126,27 @@ class DynamicsFn(torch.autograd.Function):
 
     @staticmethod
     def setup_context(ctx, inputs, output):
-        q, qd, qdd, model, base_acc = inputs
+        q, qd, qdd, model, base_acc, which = inputs
         ctx.model = model
+        ctx.set_materialize_grads(False)  # the saved intermediates never get (zero-filled) grads
         ctx.mark_non_differentiable(*output[2:])
-        ctx.save_for_backward(q, qd, *output[2:])
+        ctx.recompute = len(output) == 2
+        ctx.save_for_backward(q, qd, qdd, base_acc, *output[2:])
 
     @staticmethod
     def backward(ctx, g_tau, g_F, *unused):
         _check_no_double_backward(g_tau, g_F)
-        q, qd, *saved = ctx.saved_tensors
-        bs = BodyStates(*saved[:8])
-        fr = Forces(None, saved[8])
+        q, qd, qdd, base_acc, *saved = ctx.saved_tensors
+        if g_tau is None and g_F is None:
+            return None, None, None, None, None, None
         m = ctx.model
-        gq, gqd, gqdd = _forward_impl().dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
-        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None
+        impl = _forward_impl()
+        if ctx.recompute and impl.fused_dynamics_ok(q, qd, qdd, g_tau, g_F):
+            gq, gqd, gqdd = impl._cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F)
+        else:
+            if ctx.recompute:  # saved nothing (C++ forward) but cannot use the C++ backward here
+                bs, fr = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=True)
+            else:
+                bs, fr = BodyStates(*saved[:8]), Forces(None, saved[8])
+            gq, gqd, gqdd = impl.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None

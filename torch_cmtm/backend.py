@@ -99,6 +99,11 @@ def _cpp_der_ok(*ts) -> bool:
         t.device.type == "cpu" and not _wrapped(t) for t in ts if t is not None)
 
 
+def fused_dynamics_ok(*ts) -> bool:
+    """The fused C++ rnea forward + recomputing C++ backward apply (CPU, no torch.func transform)."""
+    return _cpp_der_ok(*ts) and uses_cpp(ts[0]) and hasattr(_cppd, "rnea_vjp")
+
+
 def dynamics_vjp(m, bs, fr, qd, g_tau, g_F):
     if _cpp_der_ok(qd, bs.v, g_tau, g_F):
         return _cppd.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
@@ -145,14 +150,14 @@ def link_kinematics(m, q, qd, qdd):
     return link_states(m, body_kinematics(m, q, qd, qdd))
 
 
-def _dynamics(m, q, qd, qdd, base_acc):
+def _dynamics(m, q, qd, qdd, base_acc, which="both"):
     """(tau, F_ex), differentiable in the active gradient mode."""
     if _twin(q, qd, qdd):
         bs = body_states(m, q, qd, qdd, base_acc)
         fj = dyn.body_forces(m, bs).fj
         return dyn.torques_from(m, fj), dyn.external_wrench_from(m, bs, fj)
     from .autograd import DynamicsFn
-    out = DynamicsFn.apply(q, qd, qdd, m, base_acc)
+    out = DynamicsFn.apply(q, qd, qdd, m, base_acc, which)
     return out[0], out[1]
 
 
@@ -163,13 +168,13 @@ def rnea(m, q, qd, qdd, base_acc):
         with torch.no_grad():
             bs = body_states(m, q, qd, qdd, base_acc)
             return dyn.torques_from(m, dyn.body_forces(m, bs).fj)
-    return _dynamics(m, q, qd, qdd, base_acc)[0]
+    return _dynamics(m, q, qd, qdd, base_acc, "tau")[0]
 
 
 def external_wrench(m, q, qd, qdd, base_acc):
     if not _needs_grad(q, qd, qdd) and uses_cpp(q) and hasattr(_cpp, "external_wrench"):
         return _cpp.external_wrench(m, q, qd, qdd, base_acc)
-    return _dynamics(m, q, qd, qdd, base_acc)[1]
+    return _dynamics(m, q, qd, qdd, base_acc, "wrench")[1]
 
 
 def center_of_mass(m, q, qd, qdd, with_vel, with_acc):

@@ -7,6 +7,7 @@ import torch
 
 from ..model import Model
 from .base import Context, Term
+from .limits import BoxBounds
 
 __all__ = ["ZMPSupport", "WrenchLimit", "check_polygon"]
 
@@ -75,14 +76,8 @@ class WrenchLimit(Term):
         if (lo > up).any():
             raise ValueError(f"{self.who}: lower > upper at components {np.flatnonzero(lo > up).tolist()}")
         self.model = model
-        self.up_index = torch.as_tensor(np.flatnonzero(np.isfinite(up)), dtype=torch.long)
-        self.lo_index = torch.as_tensor(np.flatnonzero(np.isfinite(lo)), dtype=torch.long)
-        self.upper = torch.as_tensor(up[np.isfinite(up)])
-        self.lower = torch.as_tensor(lo[np.isfinite(lo)])
+        self.bounds = BoxBounds(lo, up)
 
     def residual(self, ctx: Context) -> torch.Tensor:
-        F = ctx.wrench
-        gu = F.index_select(-1, self.up_index.to(F.device)) - self.upper.to(F)
-        gl = self.lower.to(F) - F.index_select(-1, self.lo_index.to(F.device))
-        g = torch.cat((gu, gl), -1)
+        g = self.bounds.residual(ctx.wrench)
         return g.reshape(g.shape[:-2] + (-1,))

@@ -13,7 +13,7 @@ import torch
 from ..model import FREE, Model
 from .base import Context, Term
 
-__all__ = ["TorqueLimit", "JointPositionLimit", "JointVelocityLimit", "per_coordinate"]
+__all__ = ["TorqueLimit", "JointPositionLimit", "JointVelocityLimit", "per_coordinate", "BoxBounds"]
 
 
 def per_coordinate(model: Model, value, default: torch.Tensor, fill: float, who: str) -> np.ndarray:
@@ -52,6 +52,22 @@ def per_coordinate(model: Model, value, default: torch.Tensor, fill: float, who:
     if np.isnan(out).any():
         raise ValueError(f"{who}: limit contains NaN")
     return out
+
+
+class BoxBounds:
+    """``lower <= x <= upper`` on the last dim of x; only finite bounds give components: the residual is
+    ``[x - upper, lower - x]`` on those, (..., k)."""
+
+    def __init__(self, lo: np.ndarray, up: np.ndarray):
+        self.up_index = torch.as_tensor(np.flatnonzero(np.isfinite(up)), dtype=torch.long)
+        self.lo_index = torch.as_tensor(np.flatnonzero(np.isfinite(lo)), dtype=torch.long)
+        self.upper = torch.as_tensor(up[np.isfinite(up)])
+        self.lower = torch.as_tensor(lo[np.isfinite(lo)])
+
+    def residual(self, x: torch.Tensor) -> torch.Tensor:
+        gu = x.index_select(-1, self.up_index.to(x.device)) - self.upper.to(x)
+        gl = self.lower.to(x) - x.index_select(-1, self.lo_index.to(x.device))
+        return torch.cat((gu, gl), -1)
 
 
 def _flat(g: torch.Tensor) -> torch.Tensor:
@@ -121,13 +137,7 @@ class JointPositionLimit(Term):
             i = int(np.flatnonzero(lo > up)[0])
             raise ValueError(f"{self.who}: lower > upper at coordinate {i} ({lo[i]} > {up[i]})")
         self.model = model
-        self.up_index = torch.as_tensor(np.flatnonzero(np.isfinite(up)), dtype=torch.long)
-        self.lo_index = torch.as_tensor(np.flatnonzero(np.isfinite(lo)), dtype=torch.long)
-        self.upper = torch.as_tensor(up[np.isfinite(up)])
-        self.lower = torch.as_tensor(lo[np.isfinite(lo)])
+        self.bounds = BoxBounds(lo, up)
 
     def residual(self, ctx: Context) -> torch.Tensor:
-        q = ctx.q
-        gu = q.index_select(-1, self.up_index.to(q.device)) - self.upper.to(q)
-        gl = self.lower.to(q) - q.index_select(-1, self.lo_index.to(q.device))
-        return _flat(torch.cat((gu, gl), -1))
+        return _flat(self.bounds.residual(ctx.q))
