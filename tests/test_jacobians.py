@@ -326,3 +326,49 @@ def test_rnea_derivatives_random_mjcf_trees_vs_pinocchio(seed, floating, tmp_pat
         assert _rel(dq, pd.dtau_dq[np.ix_(P, P)]) < 1e-9
         assert _rel(dqd, pd.dtau_dv[np.ix_(P, P)]) < 1e-9
         assert _rel(dqdd, Mp[np.ix_(P, P)]) < 1e-9
+
+
+@pytest.mark.parametrize("frame,pin_frame", [("world", "LOCAL_WORLD_ALIGNED"), ("local", "LOCAL")])
+def test_link_jacobian_matches_pinocchio(robot, frame, pin_frame):
+    name, m, pm = robot
+    pd = pm.createData()
+    P = v_perm(m, pm)
+    q, _, _ = random_state(m, 3, seed=12)
+    J = tc.link_jacobian(m, torch.tensor(q), m.link_names[-1], frame=frame).numpy()
+    offset = np.array([0.05, -0.02, 0.1])
+    Jo = tc.link_jacobian(m, torch.tensor(q), m.link_names[-1], offset=offset, frame=frame).numpy()
+    for i in range(3):
+        qp, _, _ = to_pin(m, pm, q[i])
+        pin.computeJointJacobians(pm, pd, qp)
+        pin.updateFramePlacements(pm, pd)
+        fid = pm.getFrameId(m.link_names[-1])
+        Jp = pin.getFrameJacobian(pm, pd, fid, getattr(pin.ReferenceFrame, pin_frame))
+        assert _rel(J[i], Jp[:, P]) < 1e-10
+        # a point offset on the link: add a frame there
+        f = pm.frames[fid]
+        pm2 = pin.Model(pm)
+        fid2 = pm2.addFrame(pin.Frame("probe", f.parentJoint, fid, f.placement * pin.SE3(np.eye(3), offset),
+                                      pin.FrameType.OP_FRAME))
+        pd2 = pm2.createData()
+        pin.computeJointJacobians(pm2, pd2, qp)
+        pin.updateFramePlacements(pm2, pd2)
+        Jp2 = pin.getFrameJacobian(pm2, pd2, fid2, getattr(pin.ReferenceFrame, pin_frame))
+        assert _rel(Jo[i], Jp2[:, P]) < 1e-10
+
+
+def test_link_jacobian_matches_pytorch_kinematics_and_is_differentiable():
+    import pytorch_kinematics as pk
+    from oracles import erd_path
+    path = erd_path(ROBOTS["panda"][0])
+    m = tc.load_urdf(path)
+    chain = pk.build_serial_chain_from_urdf(open(path, "rb").read(), "panda_link8").to(dtype=torch.float64)
+    q = torch.tensor(random_state(m, 5, seed=13)[0])
+    names = chain.get_joint_parameter_names()
+    idx = [m.q_slice(n).start for n in names]
+    Jpk = chain.jacobian(q[:, idx])
+    J = tc.link_jacobian(m, q, "panda_link8")[..., idx]
+    # pytorch_kinematics parses URDF origins in float32 (its Jacobian differs from Pinocchio's by ~1e-8):
+    # this is a consistency check of conventions; the 1e-10 oracle is Pinocchio above
+    assert torch.allclose(J, Jpk, atol=1e-6)
+    x = q[0].clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda a: tc.link_jacobian(m, a, "panda_link8"), (x,))

@@ -9,4 +9,4 @@ from .api import (FKResult, bias_forces, center_of_mass, external_wrench, forwar
 __version__ = "0.1.0"
 from .backend import get_backend, get_gradient_mode, gradient_mode, set_backend, set_gradient_mode
 from .jacobians import (center_of_mass_jacobians, external_wrench_jacobians, inverse_dynamics_jacobians,
-                        link_state_jacobians, zmp_jacobians)
+                        link_jacobian, link_state_jacobians, zmp_jacobians)

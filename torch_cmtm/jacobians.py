@@ -15,7 +15,7 @@ from .so3 import skew
 from .validation import check_state, gravity_acc
 
 __all__ = ["inverse_dynamics_jacobians", "external_wrench_jacobians", "zmp_jacobians",
-           "link_state_jacobians", "center_of_mass_jacobians"]
+           "link_state_jacobians", "center_of_mass_jacobians", "link_jacobian"]
 
 
 def _states(model, fn, q, qd, qdd, base_acc_fn, forces):
@@ -123,3 +123,47 @@ def center_of_mass_jacobians(model: Model, q, qd=None, qdd=None, tangent: bool =
             RC = bs.R @ C  # (..., nb, 3, 18)
             out.append(torch.einsum("...bij,...bkjn->...kin", RC, J) / mtot)
     return tuple(out) if tangent else tuple(_q_block_to_coords(m, q, o) for o in out)
+
+
+def link_jacobian(model: Model, q, link: str, offset=None, frame: str = "world", tangent: bool = True):
+    """Geometric Jacobian (..., 6, nv) of a point fixed on ``link`` (``offset`` in the link frame):
+    rows ``[linear; angular]`` velocity of that point, w.r.t. the joint velocities (Eq. 28, the pose block
+    of Eq. 27). ``frame="world"``: world-aligned axes (pytorch_kinematics' ``jacobian``, Pinocchio's
+    LOCAL_WORLD_ALIGNED); ``frame="local"``: the link's axes (Pinocchio's LOCAL).
+
+    Built from one forward pass: the world joint axes ``A_b K_b`` of the link's ancestors, moved to the
+    point. Differentiable w.r.t. ``q`` (through the forward pass's analytic backward). ``tangent=False``
+    maps columns to rotation-vector coordinates (d/dq instead of the local tangent).
+    """
+    from .autograd import coordinate_jacobian
+    if frame not in ("world", "local"):
+        raise ValueError(f"link_jacobian: frame must be 'world' or 'local', got {frame!r}")
+    m, q, qd, qdd = check_state(model, "link_jacobian", q)
+    li = m.link(link)
+    b = m.link_body[li]
+    bs = backend.body_kinematics(m, q, qd, qdd)
+    off = torch.zeros(3, dtype=q.dtype, device=q.device) if offset is None else \
+        torch.as_tensor(offset, dtype=q.dtype, device=q.device)
+    if off.shape[-1:] != (3,):
+        raise ValueError(f"link_jacobian: offset must have shape (3,), got {tuple(off.shape)}")
+    R_b, p_b = bs.R[..., b, :, :], bs.p[..., b, :]
+    R_l = R_b @ m.link_R[li]
+    point = p_b + (R_b @ (m.link_p[li] + (m.link_R[li] @ off[..., None])[..., 0])[..., None])[..., 0]
+    anc = set(m.ancestors[b])
+    blocks = []
+    for k in range(m.nb):
+        n = m.nqj[k]
+        if n == 0:
+            continue
+        if k not in anc:
+            blocks.append(q.new_zeros(q.shape[:-1] + (6, n)))
+            continue
+        Rk, pk = bs.R[..., k, :, :], bs.p[..., k, :]
+        ang = Rk @ m.K[k][3:]  # world joint axes: R_k K (angular), R_k K (linear) + moment arm
+        lin = Rk @ m.K[k][:3] + torch.linalg.cross(ang, (point - pk)[..., :, None].expand_as(ang), dim=-2)
+        blocks.append(torch.cat((lin, ang), -2))
+    J = torch.cat(blocks, -1) if blocks else q.new_zeros(q.shape[:-1] + (6, 0))
+    if frame == "local":
+        Rt = R_l.transpose(-1, -2)
+        J = torch.cat((Rt @ J[..., :3, :], Rt @ J[..., 3:, :]), -2)
+    return J if tangent else J @ coordinate_jacobian(m, q)
