@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from typing import Optional, Sequence, Tuple
 
+import numpy as np
 import torch
 
 from .model import Model
@@ -13,6 +14,14 @@ __all__ = ["check_state", "model_for"]
 def _wrapped(t: torch.Tensor) -> bool:
     """Inside torch.func transforms values cannot be inspected (no data-dependent checks there)."""
     return torch._C._functorch.is_functorch_wrapped_tensor(t)
+
+
+def _all_finite(x: torch.Tensor) -> bool:
+    """No NaN/inf in x. CPU tensors are checked through a zero-copy numpy view (a few us cheaper per
+    call than two torch ops, which matters for single-state calls)."""
+    if x.device.type == "cpu":
+        return bool(np.isfinite(x.detach().numpy()).all())
+    return bool(torch.isfinite(x).all())
 
 
 def model_for(model: Model, dtype: torch.dtype, device: torch.device) -> Model:
@@ -70,7 +79,7 @@ def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str]
                              f"{model.name!r} (n{'q' if k == 'q' else 'v'} = {sizes[k]})")
         if x.shape[:-1] != q.shape[:-1]:
             raise ValueError(f"{fn}: batch shapes differ: q is {tuple(q.shape)}, {k} is {tuple(x.shape)}")
-        if check_finite and not _wrapped(x) and not bool(torch.isfinite(x).all()):
+        if check_finite and not _wrapped(x) and not _all_finite(x):
             raise ValueError(f"{fn}: {k} contains non-finite values (NaN or inf)")
     m = model_for(model, q.dtype, q.device)
     batch = q.shape[:-1]
@@ -81,10 +90,15 @@ def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str]
 
 def gravity_acc(model: Model, gravity, like: torch.Tensor) -> torch.Tensor:
     """The base acceleration ``[-g; 0]`` (DESIGN.md), gravity overridable per call."""
-    g = model.gravity if gravity is None else torch.as_tensor(gravity, dtype=like.dtype, device=like.device)
+    if gravity is None:  # the model's own (cast with the model): built once
+        g = model.gravity
+        cached = model.__dict__.get("_gravity_acc")
+        if cached is None or cached[0] is not g or cached[1] != g._version:  # rebuilt if gravity changes
+            cached = model._gravity_acc = (g, g._version, torch.cat((-g, torch.zeros_like(g)), -1))
+        return cached[2].expand(like.shape[:-1] + (6,))
+    g = torch.as_tensor(gravity, dtype=like.dtype, device=like.device)
     if g.shape[-1:] != (3,):
         raise ValueError(f"gravity must have shape (3,) (or (..., 3)), got {tuple(g.shape)}")
-    if not _wrapped(g) and not bool(torch.isfinite(g).all()):
+    if not _wrapped(g) and not _all_finite(g):
         raise ValueError("gravity contains non-finite values")
-    g = g.to(dtype=like.dtype, device=like.device)
     return torch.cat((-g, torch.zeros_like(g)), -1).expand(like.shape[:-1] + (6,))
