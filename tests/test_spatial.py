@@ -332,3 +332,14 @@ def test_recursion_equals_dense_cmtm_product():
         Xl = X_body[b] @ sp.cmtm(sp.A(m.link_p[i], m.link_R[i]).expand(3, 6, 6), zero, zero)
         close(Xfk[:, i], Xl, 1e-12, f"link {name}")
     assert len(m.link_names) == 5 and m.nb == 4  # b3 merged into b2's body
+
+
+def test_so3_derivatives_have_finite_gradients_at_zero():
+    """The small-angle branches must not leak NaN gradients from the unused large-angle branch."""
+    rd = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
+    for f in (so3.exp, so3.right_jacobian, so3.right_jacobian_inv, lambda r: so3.right_jacobian_dot(r, rd)):
+        r = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+        f(r).sum().backward()
+        assert torch.isfinite(r.grad).all()
+    r = torch.tensor([1e-9, -2e-9, 0.5e-9], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: so3.right_jacobian_dot(x, rd), (r,))

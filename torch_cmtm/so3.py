@@ -83,10 +83,11 @@ def right_jacobian_dot(r: torch.Tensor, r_dot: torch.Tensor) -> torch.Tensor:
     rule (``db/dt2``, ``dc/dt2`` times ``d(t^2)/dt = 2 r.r_dot``), with Taylor branches near zero.
     """
     t2, t, small = _angle_coeffs(r)
+    tt = t * t  # the safe angle squared (1 on the small branch): finite gradients at r = 0
     s, co = torch.sin(t), torch.cos(t)
     # b = (1 - cos t)/t^2, c = (t - sin t)/t^3 as functions of u = t^2
-    db = torch.where(small, -1.0 / 24 + t2 / 360, (t * s - 2 * (1 - co)) / (2 * t2 * t2))
-    dc = torch.where(small, -1.0 / 120 + t2 / 2520, (3 * s - t * co - 2 * t) / (2 * t2 * t2 * t))
+    db = torch.where(small, -1.0 / 24 + t2 / 360, (t * s - 2 * (1 - co)) / (2 * tt * tt))
+    dc = torch.where(small, -1.0 / 120 + t2 / 2520, (3 * s - t * co - 2 * t) / (2 * tt * tt * t))
     _, b, c = _sinc_terms(r)
     du = 2 * (r * r_dot).sum(-1)
     K, Kd = skew(r), skew(r_dot)
