@@ -15,9 +15,12 @@ torch_cmtm's CMTM kinematics (Eq. 10) and inverse dynamics (Eqs. 18, 31, 36).
 The problem has a topological twist (DESIGN.md): no 0.2 m link can cross a hoop's centre line, so the
 initial trajectory is built with the right topology: fold the arm in an accordion so that the outer
 joints slide back along the hoop axis through the holes, turn the folded arm (all joints then lie
-within 0.297 m of the origin, where no obstacle reaches), unfold along the next axis. The optimiser
-then makes the base torque tiny (a falling-cat reorientation, the arm's angular momentum about the
-origin is the integral of the base torque).
+within 0.297 m of the origin, where no obstacle reaches), unfold along the next axis. With no gravity
+the base torque is the rate of the arm's angular momentum about the origin, so the turn has to be a
+falling-cat reorientation: the initial trajectory keeps the momentum at zero (the fold is compensated
+by link 5, which is free since only joint centres are constrained; the turn is a closed shape loop
+whose zero-momentum holonomy is solved to be the required 90 degree turn), and the penalty method then
+works on the residual torques from there.
 
     python examples/spherical_arm.py --out traj.npz --fig-dir figs
 """
@@ -109,15 +112,14 @@ def hoop_segments() -> np.ndarray:
 
 
 def arm_points(model: tc.Model, q: torch.Tensor):
-    """Joint centres 1..5 (..., 5, 3) and end effector (..., 3) in the world, by the CMTM recursion.
-
-    (Uses the body recursion of ``torch_cmtm.algorithms.kinematics``: the joint centre of link k is the
-    origin of body k.)"""
-    z = torch.zeros_like(q)
-    bs = body_states(model, q, z, z, q.new_zeros(q.shape[:-1] + (6,)))
-    P = bs.p[..., 1:6, :]
+    """Joint centres 1..5 (..., 5, 3) and end effector (..., 3) in the world, by ``forward_kinematics``
+    (CMTM products, Eq. 10; the joint centre of link k is its frame origin, the end effector 0.2 m along
+    link 5's z axis)."""
+    fk = tc.forward_kinematics(model, q)
+    idx = [model.link(f"link{k}") for k in range(1, 6)]
+    P = fk.p[..., idx, :]
     off = torch.tensor(EE_OFFSET, dtype=q.dtype, device=q.device)
-    ee = P[..., 4, :] + (bs.R[..., 5, :, :] @ off)
+    ee = P[..., 4, :] + (fk.R[..., idx[4], :, :] @ off)
     return P, ee
 
 
@@ -352,7 +354,8 @@ def design_loop(model, s0: np.ndarray, H_target: np.ndarray, duration: float, ha
 
 
 def zero_momentum_path(model, n_per_s: int = 400, fold: float = math.radians(72.0),
-                       windows=((0.0, 0.21), (0.11, 0.28)), seed: int = 0, verbose: bool = False):
+                       windows=((0.0, 0.21), (0.11, 0.28)), seed: int = 0, verbose: bool = False,
+                       trials: int = 6, loop_iters: int = 150):
     """The initial trajectory (t, q) on ``2 n_per_s + 1`` samples: in each second fold (zero momentum by
     joint 5), turn by a shape loop of zero momentum (the base follows the connection; the loop is solved
     for the 90 degree holonomy), unfold (the fold mirrored in time)."""
@@ -371,8 +374,8 @@ def zero_momentum_path(model, n_per_s: int = 400, fold: float = math.radians(72.
         Rend = bases[ph + 1] @ fold_rel[-1, 0]
         Ht = Rstart.T @ Rend
         best = None
-        for trial in range(6):
-            coef, err, pen = design_loop(model, s0, Ht, dur, seed=seed + 7 * trial + ph)
+        for trial in range(trials):
+            coef, err, pen = design_loop(model, s0, Ht, dur, iters=loop_iters, seed=seed + 7 * trial + ph)
             if best is None or err + 10 * pen < best[1] + 10 * best[2]:
                 best = (coef, err, pen)
             if err < 2e-2 and pen < 1e-4:
@@ -612,7 +615,7 @@ def fd_gradient_timing(problem: ArmProblem, eps=1e-6):
     return t_ad, t_fd, rel, flat.numel()
 
 
-def save_figures(fig_dir, t, q, tau, model, P_all):
+def save_figures(fig_dir, t, q, tau, model, P_all, ee_all):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -634,7 +637,7 @@ def save_figures(fig_dir, t, q, tau, model, P_all):
         ax = fig.add_subplot(2, 5, n + 1, projection="3d")
         for s in segs:
             ax.plot(*s.T, color="0.6", lw=3)
-        pts = np.vstack([P_all[i], P_all[i, -1:] * 0 + P_all[i, -1] + (P_all[i, -1] - P_all[i, -2])])
+        pts = np.vstack([P_all[i], ee_all[i][None]])
         ax.plot(*pts.T, "-o", color="C3", ms=3, lw=2)
         ax.set_xlim(-0.3, 1); ax.set_ylim(-0.3, 1); ax.set_zlim(-0.3, 1)
         ax.set_title(f"t = {t[i]:.2f} s", fontsize=8); ax.set_xticks([]); ax.set_yticks([]); ax.set_zticks([])
@@ -648,8 +651,9 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="save t, q, qd, qdd, tau (401 samples) to this .npz")
     ap.add_argument("--fig-dir", default=None, help="save figures here")
     ap.add_argument("--method", choices=("penalty", "al"), default="penalty")
+    ap.add_argument("--growth", type=float, default=10.0, help="penalty (rho) growth factor per outer iteration")
     ap.add_argument("--iters", type=int, default=200, help="L-BFGS iterations per outer iteration")
-    ap.add_argument("--outer", type=int, default=12, help="max outer (penalty update) iterations")
+    ap.add_argument("--outer", type=int, default=25, help="max outer (penalty update) iterations")
     ap.add_argument("--starts", type=int, default=1, help="starts solved as one batch")
     ap.add_argument("--samples", type=int, default=401, help="time samples used by the optimiser (odd)")
     ap.add_argument("--n-ctrl", type=int, default=96)
@@ -664,8 +668,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
-    if args.quick:
-        args.starts = min(args.starts, 1)
+    if args.quick:  # a short run for the tests: one start, coarse grid, few iterations
+        args.starts, args.samples, args.outer, args.iters = 1, 201, min(args.outer, 5), min(args.iters, 60)
 
     model = build_model()
     grad_mode = check_gradient_backend(model, args.gradient_mode)
@@ -678,7 +682,8 @@ def main(argv=None):
             paths.append((z["t"], z["q"]))
             continue
         t_i = time.perf_counter()
-        tt, qq, _ = zero_momentum_path(model, seed=args.seed + 100 * i, verbose=True)
+        tt, qq, _ = zero_momentum_path(model, seed=args.seed + 100 * i, verbose=True,
+                                       trials=1 if args.quick else 6, loop_iters=60 if args.quick else 150)
         print(f"initial trajectory {i}: {time.perf_counter() - t_i:.1f} s")
         paths.append((tt, qq))
         if cache:
@@ -692,6 +697,7 @@ def main(argv=None):
     solver = penalty_method if args.method == "penalty" else augmented_lagrangian
     w0 = dict(via=1e2, tau_base=1e-2, tau_joints=1.0, obstacle=1e4, self=1e4)
     kw = dict(weight0=w0) if args.method == "penalty" else dict(rho0=w0)
+    kw["growth"] = args.growth
     def show(it, rec):
         if args.no_progress:
             print(f"  outer {it}: t {rec['time']:.0f} s, worst " +
@@ -708,7 +714,7 @@ def main(argv=None):
     with torch.no_grad():
         q, qd, qdd = (x[best].numpy() for x in prob.traj(t_out))
         tau = tc.inverse_dynamics(model, *(torch.tensor(x) for x in (q, qd, qdd))).numpy()
-        P_all = arm_points(model, torch.tensor(q))[0].numpy()
+        P_all, ee_all = (x.numpy() for x in arm_points(model, torch.tensor(q)))
     rows, ok = constraint_report(model, t_out.numpy(), q, qd, qdd, tau)
     print(f"\nstart {best} on 401 samples:")
     print_table(rows, ok)
@@ -718,7 +724,7 @@ def main(argv=None):
                  n_outer=res.n_outer, feasible=all(ok.values()))
         print(f"saved {args.out}")
     if args.fig_dir:
-        save_figures(args.fig_dir, t_out.numpy(), q, tau, model, P_all)
+        save_figures(args.fig_dir, t_out.numpy(), q, tau, model, P_all, ee_all)
         print(f"figures in {args.fig_dir}")
     if not args.no_mujoco and os.path.exists(MJCF_PATH):
         tm, dev = mujoco_replay(prob, best)

@@ -75,7 +75,7 @@ def test_feasibility_problem_and_module_params():
         return None, {"box": torch.cat((w - 1.0, -1.0 - w))[None]}
 
     res = penalty_method(fun, lin, batch_shape=(1,), tol=1e-6, progress=False)
-    assert res.converged.all() and float(lin.weight.max()) <= 1.0 + 1e-6
+    assert res.converged.all() and float(lin.weight.detach().max()) <= 1.0 + 1e-6
 
 
 def test_bad_input():

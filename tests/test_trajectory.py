@@ -219,3 +219,11 @@ def test_float32():
     sp = BSpline(3, 9, degree=5, t_span=(0.0, 1.0), dtype=torch.float32, start=torch.zeros(3), start_zero_derivs=2)
     y = sp(torch.linspace(0, 1, 5), 2)
     assert all(x.dtype == torch.float32 for x in y)
+
+
+def test_joint_trajectory_bad_curve():
+    model = _arm(False)
+    with pytest.raises(ValueError, match="nq"):
+        JointTrajectory(model, BSpline(model.nq + 1, 8, degree=3))
+    with pytest.raises(ValueError, match="span"):
+        Polynomial(2, 3, t_span=(0.0, 1.0))(torch.tensor([1.5], dtype=D))

@@ -311,6 +311,10 @@ class Model:
                 a = self.parent[a]
             self.ancestors.append(chain[::-1])
         self.dof_body = [b for b in range(nb) for _ in range(self.nqj[b])]
+        # dof_ancestor_mask[i, j]: the body of dof j is an ancestor-or-self of the body of dof i
+        anc_sets = [set(a) for a in self.ancestors]
+        self.dof_ancestor_mask = torch.tensor([[bj in anc_sets[bi] for bj in self.dof_body] for bi in self.dof_body],
+                                              dtype=torch.bool).reshape(len(self.dof_body), len(self.dof_body))
         self.link_index = {n: i for i, n in enumerate(self.link_names)}
         self.K = self._joint_axes()
         self._cpp = None  # flattened arrays for the C++ extension, built lazily
@@ -375,7 +379,10 @@ class Model:
                   "velocity_limit", "effort_limit"):
             setattr(new, k, getattr(self, k).to(dtype=dtype, device=device))
         new.K = [K.to(dtype=dtype, device=device) for K in self.K]
+        new.dof_ancestor_mask = self.dof_ancestor_mask.to(device=device)
         new._cpp = None
+        for cache in ("_casts", "_gravity_acc", "_cpp_deriv_flat"):  # derived from the old tensors
+            new.__dict__.pop(cache, None)
         return new
 
     def __repr__(self) -> str:

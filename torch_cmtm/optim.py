@@ -98,7 +98,7 @@ def _initial(w0, name) -> float:
 
 
 def _run(fun: Fun, params, batch_shape, merit, update, state, tol, max_outer, inner_iters, history_size,
-         progress, desc, callback, method):
+         progress, desc, callback):
     params = _params_list(params)
     batch_shape = torch.Size(batch_shape)
     for p in params:
@@ -179,7 +179,7 @@ def penalty_method(fun: Fun, params, batch_shape: Sequence[int] = (), weight0: f
             st["w"][k] = torch.where(active & (v > tol), (w * growth).clamp(max=max_weight), w)
 
     return _run(fun, params, batch_shape, merit, update, state, tol, max_outer, inner_iters, history_size,
-                progress, "penalty", callback, "penalty")
+                progress, "penalty", callback)
 
 
 def augmented_lagrangian(fun: Fun, params, batch_shape: Sequence[int] = (), rho0: float = 10.0,
@@ -217,4 +217,4 @@ def augmented_lagrangian(fun: Fun, params, batch_shape: Sequence[int] = (), rho0
             st["prev"][k] = torch.where(active, v, prev)
 
     return _run(fun, params, batch_shape, merit, update, state, tol, max_outer, inner_iters, history_size,
-                progress, "aug-lagrangian", callback, "al")
+                progress, "aug-lagrangian", callback)

@@ -330,8 +330,6 @@ class JointTrajectory(nn.Module):
         super().__init__()
         if getattr(curve, "dim", None) != model.nq:
             raise ValueError(f"JointTrajectory: curve dim {getattr(curve, 'dim', None)} != model.nq {model.nq}")
-        if model.nq != model.nv:
-            pass  # nq == nv for rotation-vector coordinates; kept general below
         self.model = model
         self.curve = curve
 

@@ -121,11 +121,7 @@ def mass_matrix_from(model: Model, bs: BodyStates) -> torch.Tensor:
     Kall = torch.cat([K for K in model.K if K.shape[1]], 1).T  # (nv, 6)
     Sw = (Aw.index_select(-3, db) @ Kall[..., None])[..., 0]  # (..., nv, 6)
     F = (Mw.index_select(-3, db) @ Sw[..., None])[..., 0]  # (..., nv, 6)
-    anc = torch.zeros(nv, nv, dtype=torch.bool)
-    for i in range(nv):
-        for j in range(nv):
-            anc[i, j] = model.dof_body[j] in model.ancestors[model.dof_body[i]]
-    anc = anc.to(bs.v.device)
+    anc = model.dof_ancestor_mask.to(bs.v.device)
     G = F @ Sw.transpose(-1, -2)  # G_ij = S_i^T M^_{b(i)} S_j
     L = torch.where(anc, G, torch.zeros_like(G))
     same = anc & anc.T
