@@ -18,10 +18,10 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 import torch_cmtm as tc  # noqa: E402
-from torch_cmtm import _cpp_derivatives as cd, backend  # noqa: E402
+from torch_cmtm import _cpp_derivatives as cd  # noqa: E402
 
 sys.path.insert(0, HERE)
-from bench_derivatives import _cpp_dynamics_vjp, best, cpp_jacobians  # noqa: E402
+from bench_derivatives import best  # noqa: E402
 
 SIZES = (8, 16, 32, 64, 128)
 
@@ -40,8 +40,6 @@ def main():
     torch.set_num_threads(1)
     if not cd.available():
         sys.exit("the C++ derivative kernels are not built (torch_cmtm._cpp_derivatives.available() is False)")
-    if "_cpp_derivatives" not in open(backend.__file__).read():
-        backend.dynamics_vjp = _cpp_dynamics_vjp  # proposed dispatch (integration pending)
     rows = []
     for n in SIZES:
         m = chain(n)
@@ -57,7 +55,7 @@ def main():
             with torch.no_grad():
                 tc.inverse_dynamics(m, q, qd, qdd)
 
-        tj = best(lambda: cpp_jacobians(m, q, qd, qdd)) / B * 1e6
+        tj = best(lambda: tc.inverse_dynamics_jacobians(m, q, qd, qdd)) / B * 1e6
         tv = best(vjp) / B * 1e6
         tf = best(fwd) / B * 1e6
         rows.append((n, tj, tv, tf))
