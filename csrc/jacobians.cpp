@@ -21,6 +21,7 @@
 #include <vector>
 
 #include "derivatives.h"
+#include "recursion.h"
 
 namespace tcm {
 namespace {
@@ -177,6 +178,29 @@ void dynamics_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* Rw, co
   });
 }
 
+// rnea_jacobians: the same from the inputs (q, qd, qdd, base_acc): each sample's forward states
+// (world poses, twists, parent motion, joint forces) are computed into a per-chunk scratch first
+// (forward_sample of recursion.h), so no per-body state tensor is materialised.
+template <typename T>
+void rnea_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
+                           int64_t ba_stride, T* out, T* wr) {
+  const int64_t nb = m.nb, nv = m.nv;
+  std::vector<int64_t> end, vend;
+  der::subtree_ends(m, end, vend);
+  at::parallel_for(0, N, 1, [&](int64_t begin, int64_t stop) {
+    std::vector<T> scratch(72 * nb + 36 * nv + 54 * nb);
+    T *Mg = scratch.data(), *Dg = Mg + 36 * nb, *Row = Dg + 36 * nb, *Sw = Row + 12 * nv, *Col = Sw + 6 * nv;
+    T *R = Col + 18 * nv, *p = R + 9 * nb, *Rr = p + 3 * nb, *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb,
+      *vp = a + 6 * nb, *ap = vp + 6 * nb, *fj = ap + 6 * nb;
+    for (int64_t n = begin; n < stop; ++n) {
+      forward_sample<T>(m, q + nv * n, qd + nv * n, qdd + nv * n, ba + ba_stride * n, R, p, Rr, pr, v, a, vp, ap,
+                        nullptr, fj);
+      dynamics_jacobians_sample(m, vend.data(), R, p, v, vp, ap, fj, qd + nv * n, Mg, Dg, Row, Sw, Col,
+                                out + 3 * nv * nv * n, wr + 18 * nv * n);
+    }
+  });
+}
+
 // state_jacobians: J_(b,k) = X^_b J_(p,k) for ancestors' dofs k (Eq. 25), J_(b,b) for b's own (Eq. 27).
 // out (nb, 3, 18, nv) per sample; rows (d alpha, d v, d dv), index 1 over (dq, dqd, dqdd).
 template <typename T>
@@ -296,6 +320,27 @@ std::tuple<at::Tensor, at::Tensor> dynamics_jacobians(const at::Tensor& ints, co
   return {out, wr};
 }
 
+std::tuple<at::Tensor, at::Tensor> rnea_jacobians(const at::Tensor& ints, const at::Tensor& reals,
+                                                  const at::Tensor& q_, const at::Tensor& qd_,
+                                                  const at::Tensor& qdd_, const at::Tensor& base_acc_) {
+  const char* fn = "torch_cmtm.rnea_jacobians";
+  const int64_t N = check_q(ints, reals, q_, fn);
+  const int64_t nv = ints.data_ptr<int64_t>()[1];
+  at::Tensor q = q_.contiguous();
+  at::Tensor qd = check_joint_input(qd_, fn, "qd", N, nv, reals);
+  at::Tensor qdd = check_joint_input(qdd_, fn, "qdd", N, nv, reals);
+  int64_t bas = 0;
+  at::Tensor ba = check_base_acc(base_acc_, fn, N, reals, &bas);
+  at::Tensor out = at::empty({N, 3, nv, nv}, qd.options());
+  at::Tensor wr = at::empty({N, 3, 6, nv}, qd.options());
+  AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_rnea_jacobians", [&] {
+    const auto m = view_model<scalar_t>(ints, reals);
+    auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
+    rnea_jacobians_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, P(out), P(wr));
+  });
+  return {out, wr};
+}
+
 at::Tensor state_jacobians(const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& Rr,
                            const at::Tensor& pr, const at::Tensor& vp, const at::Tensor& ap, const at::Tensor& qd) {
   const char* fn = "torch_cmtm.state_jacobians";
@@ -315,11 +360,14 @@ at::Tensor state_jacobians(const at::Tensor& ints, const at::Tensor& reals, cons
 TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
   m.def("dynamics_jacobians(Tensor ints, Tensor reals, Tensor R, Tensor p, Tensor v, Tensor vp, Tensor ap, "
         "Tensor fj, Tensor qd) -> (Tensor, Tensor)");
+  m.def("rnea_jacobians(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc) "
+        "-> (Tensor, Tensor)");
   m.def("state_jacobians(Tensor ints, Tensor reals, Tensor Rr, Tensor pr, Tensor vp, Tensor ap, Tensor qd) "
         "-> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(torch_cmtm, CPU, m) {
   m.impl("dynamics_jacobians", &tcm::dynamics_jacobians);
+  m.impl("rnea_jacobians", &tcm::rnea_jacobians);
   m.impl("state_jacobians", &tcm::state_jacobians);
 }

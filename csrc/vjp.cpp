@@ -7,6 +7,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <cmath>
 #include <optional>
 #include <tuple>
 #include <vector>
@@ -148,6 +149,73 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> rnea_vjp(const at::Tensor& ints, 
   return {gq, gqd, gqdd};
 }
 
+// Cotangent of the local tangent -> cotangent of the coordinates (autograd.tangent_to_coordinate_grad):
+// spherical g_r = Jr(r)^T g = g + b r x g + c r x (r x g); free [p, r]: g_p = exp(r) g_lin =
+// g + a r x g + b r x (r x g), g_r as spherical; a = sin t / t, b = (1 - cos t)/t^2, c = (t - sin t)/t^3.
+template <typename T>
+inline void rot_coeffs(const T* r, T& a, T& b, T& c) {
+  const T t2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+  const T small = sizeof(T) == 8 ? T(1e-8) : T(1e-4);
+  if (t2 < small) {
+    a = T(1) - t2 / 6 + t2 * t2 / 120;
+    b = T(0.5) - t2 / 24 + t2 * t2 / 720;
+    c = T(1) / 6 - t2 / 120 + t2 * t2 / 5040;
+  } else {
+    const T t = std::sqrt(t2), s = std::sin(t), co = std::cos(t);
+    a = s / t;
+    b = (T(1) - co) / t2;
+    c = (t - s) / (t2 * t);
+  }
+}
+
+template <typename T>
+inline void rodrigues_apply(const T* r, T k1, T k2, const T* g, T* o) {  // g + k1 r x g + k2 r x (r x g)
+  T x[3], y[3];
+  sm::cross(r, g, x);
+  sm::cross(r, x, y);
+  for (int i = 0; i < 3; ++i) o[i] = g[i] + k1 * x[i] + k2 * y[i];
+}
+
+template <typename T>
+void coordinate_grad_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* g, T* out) {
+  const int64_t nb = m.nb, nv = m.nv;
+  at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
+    for (int64_t n = begin; n < end; ++n) {
+      const T *qn = q + nv * n, *gn = g + nv * n;
+      T* on = out + nv * n;
+      for (int64_t i = 0; i < nv; ++i) on[i] = gn[i];
+      for (int64_t b = 0; b < nb; ++b) {
+        const int64_t s = m.q_start[b];
+        T a, bb, c;
+        if (m.jtype[b] == SPHERICAL) {
+          rot_coeffs(qn + s, a, bb, c);
+          rodrigues_apply(qn + s, bb, c, gn + s, on + s);
+        } else if (m.jtype[b] == FREE) {
+          const T* r = qn + s + 3;
+          rot_coeffs(r, a, bb, c);
+          rodrigues_apply(r, a, bb, gn + s, on + s);
+          rodrigues_apply(r, bb, c, gn + s + 3, on + s + 3);
+        }
+      }
+    }
+  });
+}
+
+at::Tensor coordinate_grad(const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q_,
+                           const at::Tensor& g_) {
+  const char* fn = "torch_cmtm.coordinate_grad";
+  const int64_t N = check_q(ints, reals, q_, fn);
+  const int64_t nv = ints.data_ptr<int64_t>()[1];
+  at::Tensor q = q_.contiguous();
+  at::Tensor g = check_joint_input(g_, fn, "g", N, nv, reals);
+  at::Tensor out = at::empty({N, nv}, g.options());
+  AT_DISPATCH_FLOATING_TYPES(g.scalar_type(), "torch_cmtm_coordinate_grad", [&] {
+    const auto m = view_model<scalar_t>(ints, reals);
+    coordinate_grad_kernel<scalar_t>(m, N, q.data_ptr<scalar_t>(), g.data_ptr<scalar_t>(), out.data_ptr<scalar_t>());
+  });
+  return out;
+}
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor> fk_vjp(const at::Tensor& ints, const at::Tensor& reals,
                                                       const at::Tensor& R, const at::Tensor& Rr,
                                                       const at::Tensor& pr, const at::Tensor& vp,
@@ -215,6 +283,7 @@ TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
         "Tensor gR, Tensor gp, Tensor gv, Tensor ga) -> (Tensor, Tensor, Tensor)");
   m.def("dynamics_vjp(Tensor ints, Tensor reals, Tensor Rr, Tensor pr, Tensor v, Tensor vp, Tensor ap, "
         "Tensor fj, Tensor qd, Tensor? g_tau, Tensor? g_F) -> (Tensor, Tensor, Tensor)");
+  m.def("coordinate_grad(Tensor ints, Tensor reals, Tensor q, Tensor g) -> Tensor");
   m.def("rnea_vjp(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc, Tensor? g_tau, "
         "Tensor? g_F) -> (Tensor, Tensor, Tensor)");
 }
@@ -223,4 +292,5 @@ TORCH_LIBRARY_IMPL(torch_cmtm, CPU, m) {
   m.impl("fk_vjp", &tcm::fk_vjp);
   m.impl("dynamics_vjp", &tcm::dynamics_vjp);
   m.impl("rnea_vjp", &tcm::rnea_vjp);
+  m.impl("coordinate_grad", &tcm::coordinate_grad);
 }

@@ -235,3 +235,22 @@ def test_bad_inputs_raise():
         torch.ops.torch_cmtm.dynamics_jacobians(ints, reals, bs.R, bs.p, bs.v, bs.vp, bs.ap, fr.fj[:, :2], qd)
     with pytest.raises(RuntimeError, match="model ints"):
         torch.ops.torch_cmtm.dynamics_vjp(ints[:-1], reals, bs.Rr, bs.pr, bs.v, bs.vp, bs.ap, fr.fj, qd, gt, None)
+
+
+@pytest.mark.parametrize("name", ["talos", "spherical"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_coordinate_grad_matches_reference(name, dtype):
+    """The C++ tangent->coordinate cotangent map equals the torch one, small angles included."""
+    from torch_cmtm import autograd as ag, backend
+    m = _model(name).to(dtype)
+    q = torch.tensor(oracles.random_state(m, 6, seed=5)[0], dtype=dtype)
+    q[0] *= 1e-6  # the Taylor branch
+    g = torch.randn(6, m.nv, dtype=torch.float64).to(dtype)
+    out = cd.coordinate_grad(m, q, g)
+    old = backend.get_backend()
+    try:
+        backend.set_backend("torch")
+        ref = ag.tangent_to_coordinate_grad(m, q, g)
+    finally:
+        backend.set_backend(old)
+    _close(out, ref, TOL[dtype])

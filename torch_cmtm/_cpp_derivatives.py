@@ -146,6 +146,32 @@ def rnea_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor,
     return tuple(o.reshape(batch + (model.nv,)) for o in out)
 
 
+def coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """C++ twin of :func:`torch_cmtm.autograd.tangent_to_coordinate_grad` (..., nv) -> (..., nq)."""
+    fn = "torch_cmtm coordinate_grad"
+    _need()
+    batch, dt = tuple(q.shape[:-1]), q.dtype
+    ints, reals = flat_model(model, dt)
+    out = torch.ops.torch_cmtm.coordinate_grad(ints, reals, _flat(fn, "q", q, batch, (model.nq,), dt),
+                                               _flat(fn, "g", g, batch, (model.nv,), dt))
+    return out.reshape(batch + (model.nq,))
+
+
+def rnea_jacobians(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor):
+    """:func:`dynamics_jacobians` from the inputs, the forward states computed per sample in C++:
+    ``(dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``."""
+    fn = "torch_cmtm rnea_jacobians"
+    _need()
+    batch, dt = tuple(q.shape[:-1]), q.dtype
+    F = lambda name, x, inner: _flat(fn, name, x, batch, inner, dt)
+    ints, reals = flat_model(model, dt)
+    ba = _cpp._base_acc(fn, base_acc, batch, math.prod(batch))
+    dtau, dF = torch.ops.torch_cmtm.rnea_jacobians(ints, reals, F("q", q, (model.nq,)), F("qd", qd, (model.nv,)),
+                                                   F("qdd", qdd, (model.nv,)), ba.detach())
+    nv = model.nv
+    return dtau.reshape(batch + (3, nv, nv)), dF.reshape(batch + (3, 6, nv))
+
+
 def dynamics_jacobians(model: Model, bs, fr, qd: torch.Tensor):
     """Full Jacobians of tau (Eq. 38) and F_ex (Eq. 41) w.r.t. (dq tangent, qd, qdd) by Eq. (33)'s recursion:
     ``(dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``, the leading 3 indexing dq, dqd, dqdd."""

@@ -28,6 +28,11 @@ def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -
     Spherical: ``d alpha = Jr(r) dr`` so ``g_r = Jr^T g``. Free ``[p, r]``: ``d alpha_lin = exp(r)^T dp``
     (the world position moves the body along ``R``), so ``g_p = exp(r) g_lin`` and ``g_r = Jr^T g_ang``.
     """
+    if not any(t in (SPHERICAL, FREE) for t in model.jtype):
+        return g
+    from . import backend
+    if backend._cpp_der_ok(q, g) and hasattr(backend._cppd, "coordinate_grad") and not g.requires_grad:
+        return backend._cppd.coordinate_grad(model, q, g)
     parts, last = [], 0
     for b in range(model.nb):
         t, s, n = model.jtype[b], model.q_start[b], model.nqj[b]

@@ -39,10 +39,16 @@ def _q_block_to_coords(m, q, J):
 
 
 def _dyn_jacobians(model, fn, q, qd, qdd, gravity):
-    m, q, qd, qdd, bs, fr = _states(model, fn, q, qd, qdd, lambda m, q: gravity_acc(m, gravity, q), True)
+    """(model, q, dtau, dF) and a thunk giving F_ex: fused in C++ when it applies."""
+    m, q, qd, qdd = check_state(model, fn, q, qd, qdd)
+    ba = gravity_acc(m, gravity, q)
     with torch.no_grad():
+        if backend.fused_dynamics_ok(q, qd, qdd):
+            dtau, dF = backend._cppd.rnea_jacobians(m, q, qd, qdd, ba)
+            return m, q, dtau, dF, lambda: backend.external_wrench(m, q, qd, qdd, ba)
+        bs, fr = backend.forward_states(m, q, qd, qdd, ba, with_forces=True)
         dtau, dF = backend.dynamics_jacobians(m, bs, fr, qd)
-    return m, q, bs, fr, dtau, dF
+    return m, q, dtau, dF, lambda: external_wrench_from(m, bs, fr.fj)
 
 
 def inverse_dynamics_jacobians(model: Model, q, qd, qdd, gravity=None, tangent: bool = True):
@@ -50,21 +56,21 @@ def inverse_dynamics_jacobians(model: Model, q, qd, qdd, gravity=None, tangent: 
 
     ``dtau_dqdd`` is the mass matrix. Equal to Pinocchio's ``computeRNEADerivatives`` (dtau_dq, dtau_dv, M).
     """
-    m, q, bs, fr, dtau, _ = _dyn_jacobians(model, "inverse_dynamics_jacobians", q, qd, qdd, gravity)
+    m, q, dtau, _, _ = _dyn_jacobians(model, "inverse_dynamics_jacobians", q, qd, qdd, gravity)
     return _to_coords(m, q, dtau[..., 0, :, :], tangent), dtau[..., 1, :, :], dtau[..., 2, :, :]
 
 
 def external_wrench_jacobians(model: Model, q, qd, qdd, gravity=None, tangent: bool = True):
     """``(dF_dq, dF_dqd, dF_dqdd)``, each (..., 6, nv): the world's row ``N_(W,i)`` of Eq. (41)."""
-    m, q, bs, fr, _, dF = _dyn_jacobians(model, "external_wrench_jacobians", q, qd, qdd, gravity)
+    m, q, _, dF, _ = _dyn_jacobians(model, "external_wrench_jacobians", q, qd, qdd, gravity)
     return _to_coords(m, q, dF[..., 0, :, :], tangent), dF[..., 1, :, :], dF[..., 2, :, :]
 
 
 def zmp_jacobians(model: Model, q, qd, qdd, plane_height=0.0, gravity=None, tangent: bool = True):
     """``(dzmp_dq, dzmp_dqd, dzmp_dqdd)``, each (..., 2, nv): Eq. (41) ``Z N_(W,i)`` with Z of Eq. (42)
     generalised to the plane ``z = plane_height``."""
-    m, q, bs, fr, _, dF = _dyn_jacobians(model, "zmp_jacobians", q, qd, qdd, gravity)
-    F = external_wrench_from(m, bs, fr.fj)
+    m, q, _, dF, wrench = _dyn_jacobians(model, "zmp_jacobians", q, qd, qdd, gravity)
+    F = wrench()
     zmp_from_wrench(F, plane_height)  # raises when f_z ~ 0
     Z = der.zmp_matrix(F, plane_height).unsqueeze(-3)
     J = Z @ dF
