@@ -30,14 +30,13 @@ def _ext_modules():
         ) from e
     os.environ.setdefault("MAX_JOBS", "2")
     sources = sorted(os.path.relpath(p, HERE) for p in glob.glob(os.path.join(HERE, "csrc", "*.cpp")))
-    ext = CppExtension(
-        name="torch_cmtm._C",
-        sources=sources,
-        include_dirs=[os.path.join(HERE, "csrc")],
-        extra_compile_args=["-O3", "-g0", "-fopenmp"],
-        extra_link_args=["-fopenmp"],
-    )
-    return [ext], {"build_ext": BuildExtension.with_options(use_ninja=True)}
+    common = ["-O3", "-g0", "-fopenmp", "-fno-math-errno"]
+    # The same sources twice: a portable build, and one with AVX2 + FMA that torch_cmtm/_cpp.py loads
+    # instead when torch reports the CPU capable of it (only one of the two is ever imported).
+    exts = [CppExtension(name=name, sources=sources, include_dirs=[os.path.join(HERE, "csrc")],
+                         extra_compile_args=common + flags, extra_link_args=["-fopenmp"])
+            for name, flags in (("torch_cmtm._C", []), ("torch_cmtm._C_avx2", ["-mavx2", "-mfma"]))]
+    return exts, {"build_ext": BuildExtension.with_options(use_ninja=True)}
 
 
 ext_modules, cmdclass = _ext_modules()

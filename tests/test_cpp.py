@@ -29,6 +29,34 @@ def test_extension_loaded():
     assert _cpp.load_error() is None, f"torch_cmtm._C failed to load: {_cpp.load_error()!r}"
     assert _cpp._C is not None
     assert _cpp.available() == (not FORCED)
+    # the AVX2 + FMA build is the one taken where torch says the CPU supports it (a broken build of it
+    # must not hide behind the portable one), and both builds give the same numbers
+    capable = torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")
+    assert _cpp.variant() == ("avx2" if capable else "portable")
+
+
+def test_portable_and_avx2_builds_agree():
+    if _cpp.variant() != "avx2":
+        pytest.skip("the AVX2 build is not used on this CPU")
+    import subprocess
+    import sys
+    code = ("import torch, sys; sys.path.insert(0, 'tests'); import torch_cmtm as tc; "
+            "from torch_cmtm import _cpp; from oracles import load_pair, random_state; "
+            "m, _ = load_pair('talos'); q, qd, qdd = (torch.tensor(x) for x in random_state(m, 8, seed=1)); "
+            "torch.save((_cpp.variant(), tc.inverse_dynamics(m, q, qd, qdd), "
+            "tc.inverse_dynamics_jacobians(m, q, qd, qdd)[0]), sys.argv[1])")
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        outs = []
+        for cap in ("", "default"):
+            env = dict(os.environ, ATEN_CPU_CAPABILITY=cap) if cap else dict(os.environ)
+            path = os.path.join(d, f"out{cap}.pt")
+            subprocess.run([sys.executable, "-c", code, path], check=True, env=env,
+                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            outs.append(torch.load(path))
+    assert [o[0] for o in outs] == ["avx2", "portable"]
+    for a, b in zip(outs[0][1:], outs[1][1:]):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-9)
 
 
 # ---- models -------------------------------------------------------------------------------------------

@@ -20,12 +20,25 @@ from typing import Tuple
 
 import torch
 
-try:  # pragma: no cover - depends on the build
-    from . import _C  # type: ignore[attr-defined]
-    _LOAD_ERROR = None
-except Exception as e:  # noqa: BLE001
-    _C = None
-    _LOAD_ERROR = e
+
+
+def _load():
+    """The AVX2 + FMA build when torch reports the CPU capable of it, else the portable one."""
+    import importlib
+
+    names = ["torch_cmtm._C"]
+    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
+        names.insert(0, "torch_cmtm._C_avx2")
+    err = None
+    for name in names:
+        try:
+            return importlib.import_module(name), None
+        except Exception as e:  # noqa: BLE001 - depends on the build
+            err = err or e
+    return None, err
+
+
+_C, _LOAD_ERROR = _load()
 
 _forced_torch = os.environ.get("TORCH_CMTM_FORCE_TORCH", "0") not in ("", "0")
 
@@ -35,6 +48,13 @@ __all__ = ["available", "load_error", "supports", "flat_model", "forward", "link
 
 def available() -> bool:
     return _C is not None and not _forced_torch
+
+
+def variant() -> str:
+    """Which build is loaded: ``"avx2"``, ``"portable"`` or ``"none"``."""
+    if _C is None:
+        return "none"
+    return "avx2" if _C.__name__.endswith("_avx2") else "portable"
 
 
 def load_error():
