@@ -52,7 +52,7 @@ def backend_name(like: torch.Tensor = None) -> str:
     from torch_cmtm import _cpp, backend
 
     if _cpp.available():
-        s = "C++ extension loaded (torch_cmtm._C)"
+        s = f"C++ extension loaded ({_cpp._C.__name__}, {_cpp.variant()} build)"
     else:
         why = _cpp.load_error()
         s = "C++ extension not available" + (f" ({type(why).__name__}: {why})" if why is not None else " (forced off)")

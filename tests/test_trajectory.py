@@ -182,15 +182,6 @@ def test_rotation_rates_gradient_finite_at_zero():
     assert torch.isfinite(sp.free.grad).all()
 
 
-def test_right_jacobian_dot_matches_so3():
-    from torch_cmtm.trajectory import _right_jacobian_dot
-    r = torch.randn(20, 3, dtype=D)
-    r[0] = 0
-    r[1] = 1e-6
-    rd = torch.randn(20, 3, dtype=D)
-    assert torch.allclose(_right_jacobian_dot(r, rd), so3.right_jacobian_dot(r, rd), atol=1e-12)
-
-
 def test_gradcheck_bspline_joint_trajectory():
     model = _arm(False)
     sp = BSpline(model.nq, 7, degree=4, t_span=(0.0, 1.0))

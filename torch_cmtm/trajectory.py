@@ -362,26 +362,9 @@ class JointTrajectory(nn.Module):
         return y, torch.cat(qd_parts, -1), torch.cat(qdd_parts, -1)
 
 
-def _right_jacobian_dot(r, r_dot):
-    """``d/dt Jr(r(t))``, the same formula as :func:`torch_cmtm.so3.right_jacobian_dot` but with the
-    large-angle branch evaluated on the safe angle only, so its gradient is finite at ``r = 0``
-    (``so3.right_jacobian_dot`` divides by the unguarded ``t^2`` there; torch.where then gives NaN
-    gradients). The tests check the two agree in value."""
-    t2, t, small = so3._angle_coeffs(r)
-    tt = t * t  # safe: 1 where small
-    s, co = torch.sin(t), torch.cos(t)
-    db = torch.where(small, -1.0 / 24 + t2 / 360, (t * s - 2 * (1 - co)) / (2 * tt * tt))
-    dc = torch.where(small, -1.0 / 120 + t2 / 2520, (3 * s - t * co - 2 * t) / (2 * tt * tt * t))
-    _, b, c = so3._sinc_terms(r)
-    du = 2 * (r * r_dot).sum(-1)
-    K, Kd = so3.skew(r), so3.skew(r_dot)
-    bd, cd = (db * du)[..., None, None], (dc * du)[..., None, None]
-    return -bd * K - b[..., None, None] * Kd + cd * (K @ K) + c[..., None, None] * (Kd @ K + K @ Kd)
-
-
 def _rot_rates(r, rd, rdd):
     J = so3.right_jacobian(r)
-    Jd = _right_jacobian_dot(r, rd)
+    Jd = so3.right_jacobian_dot(r, rd)
     w = (J @ rd[..., None])[..., 0]
     dw = (J @ rdd[..., None])[..., 0] + (Jd @ rd[..., None])[..., 0]
     return w, dw
