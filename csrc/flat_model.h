@@ -155,6 +155,26 @@ inline at::Tensor check_base_acc(const at::Tensor& ba, const char* fn, int64_t N
   return ba.contiguous();
 }
 
+// The inputs of every kernel that runs the forward recursion: q, qd, qdd (N, nv) and the base
+// acceleration, validated against the model and made contiguous.
+struct StateInputs {
+  int64_t N = 0, nv = 0, ba_stride = 0;
+  at::Tensor q, qd, qdd, ba;
+};
+
+inline StateInputs check_state_inputs(const char* fn, const at::Tensor& ints, const at::Tensor& reals,
+                                      const at::Tensor& q, const at::Tensor& qd, const at::Tensor& qdd,
+                                      const at::Tensor& base_acc) {
+  StateInputs s;
+  s.N = check_q(ints, reals, q, fn);
+  s.nv = ints.data_ptr<int64_t>()[1];
+  s.q = q.contiguous();
+  s.qd = check_joint_input(qd, fn, "qd", s.N, s.nv, reals);
+  s.qdd = check_joint_input(qdd, fn, "qdd", s.N, s.nv, reals);
+  s.ba = check_base_acc(base_acc, fn, s.N, reals, &s.ba_stride);
+  return s;
+}
+
 // Batch grain for at::parallel_for: a few samples per task amortise the fork.
 constexpr int64_t kGrain = 4;
 

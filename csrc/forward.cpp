@@ -31,13 +31,9 @@ std::vector<at::Tensor> forward(const at::Tensor& ints, const at::Tensor& reals,
                                 const at::Tensor& qd_, const at::Tensor& qdd_, const at::Tensor& base_acc_,
                                 bool with_forces) {
   const char* fn = "torch_cmtm._C.forward";
-  const int64_t N = check_q(ints, reals, q_, fn);
-  const int64_t nv = q_.size(1), nb = ints.data_ptr<int64_t>()[0];
-  at::Tensor q = q_.contiguous();
-  at::Tensor qd = check_joint_input(qd_, fn, "qd", N, nv, reals);
-  at::Tensor qdd = check_joint_input(qdd_, fn, "qdd", N, nv, reals);
-  int64_t bas = 0;
-  at::Tensor ba = check_base_acc(base_acc_, fn, N, reals, &bas);
+  const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_);
+  const int64_t N = in.N, nv = in.nv, bas = in.ba_stride, nb = ints.data_ptr<int64_t>()[0];
+  const at::Tensor &q = in.q, &qd = in.qd, &qdd = in.qdd, &ba = in.ba;
   auto opt = q.options();
   at::Tensor R = at::empty({N, nb, 3, 3}, opt), p = at::empty({N, nb, 3}, opt);
   at::Tensor Rr = at::empty({N, nb, 3, 3}, opt), pr = at::empty({N, nb, 3}, opt);

@@ -324,13 +324,9 @@ std::tuple<at::Tensor, at::Tensor> rnea_jacobians(const at::Tensor& ints, const 
                                                   const at::Tensor& q_, const at::Tensor& qd_,
                                                   const at::Tensor& qdd_, const at::Tensor& base_acc_) {
   const char* fn = "torch_cmtm.rnea_jacobians";
-  const int64_t N = check_q(ints, reals, q_, fn);
-  const int64_t nv = ints.data_ptr<int64_t>()[1];
-  at::Tensor q = q_.contiguous();
-  at::Tensor qd = check_joint_input(qd_, fn, "qd", N, nv, reals);
-  at::Tensor qdd = check_joint_input(qdd_, fn, "qdd", N, nv, reals);
-  int64_t bas = 0;
-  at::Tensor ba = check_base_acc(base_acc_, fn, N, reals, &bas);
+  const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_);
+  const int64_t N = in.N, nv = in.nv, bas = in.ba_stride;
+  const at::Tensor &q = in.q, &qd = in.qd, &qdd = in.qdd, &ba = in.ba;
   at::Tensor out = at::empty({N, 3, nv, nv}, qd.options());
   at::Tensor wr = at::empty({N, 3, 6, nv}, qd.options());
   AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_rnea_jacobians", [&] {

@@ -128,13 +128,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> rnea_vjp(const at::Tensor& ints, 
                                                         const std::optional<at::Tensor>& g_tau,
                                                         const std::optional<at::Tensor>& g_F) {
   const char* fn = "torch_cmtm.rnea_vjp";
-  const int64_t N = check_q(ints, reals, q_, fn);
-  const int64_t nv = ints.data_ptr<int64_t>()[1];
-  at::Tensor q = q_.contiguous();
-  at::Tensor qd = check_joint_input(qd_, fn, "qd", N, nv, reals);
-  at::Tensor qdd = check_joint_input(qdd_, fn, "qdd", N, nv, reals);
-  int64_t bas = 0;
-  at::Tensor ba = check_base_acc(base_acc_, fn, N, reals, &bas);
+  const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_);
+  const int64_t N = in.N, nv = in.nv, bas = in.ba_stride;
+  const at::Tensor &q = in.q, &qd = in.qd, &qdd = in.qdd, &ba = in.ba;
   at::Tensor gt, gF;
   if (g_tau.has_value()) gt = check_joint_input(*g_tau, fn, "g_tau", N, nv, reals);
   if (g_F.has_value()) gF = check_joint_input(*g_F, fn, "g_F", N, 6, reals);
