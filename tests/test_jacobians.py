@@ -28,6 +28,16 @@ def robot(request):
     return request.param, *load_pair(request.param)
 
 
+def _assert_rnea_derivatives(m, pm, pd, P, ours, theirs):
+    """Our (dtau_dq, dtau_dqd, dtau_dqdd) at one state against Pinocchio's computeRNEADerivatives."""
+    pin.computeRNEADerivatives(pm, pd, *theirs)
+    Mp = np.triu(pd.M) + np.triu(pd.M, 1).T
+    dq, dqd, dqdd = tc.inverse_dynamics_jacobians(m, *(torch.tensor(x) for x in ours))
+    assert _rel(dq, pd.dtau_dq[np.ix_(P, P)]) < 1e-9
+    assert _rel(dqd, pd.dtau_dv[np.ix_(P, P)]) < 1e-9
+    assert _rel(dqdd, Mp[np.ix_(P, P)]) < 1e-9
+
+
 def test_rnea_derivatives_match_pinocchio(robot):
     name, m, pm = robot
     pd = pm.createData()
@@ -35,12 +45,7 @@ def test_rnea_derivatives_match_pinocchio(robot):
     q, qd, qdd = random_state(m, N_STATES, seed=1)
     for i in range(N_STATES):
         qp, vp, ap = to_pin(m, pm, q[i], qd[i], qdd[i])
-        pin.computeRNEADerivatives(pm, pd, qp, vp, ap)
-        Mp = np.triu(pd.M) + np.triu(pd.M, 1).T
-        dq, dqd, dqdd = tc.inverse_dynamics_jacobians(m, torch.tensor(q[i]), torch.tensor(qd[i]), torch.tensor(qdd[i]))
-        assert _rel(dq, pd.dtau_dq[np.ix_(P, P)]) < 1e-9
-        assert _rel(dqd, pd.dtau_dv[np.ix_(P, P)]) < 1e-9
-        assert _rel(dqdd, Mp[np.ix_(P, P)]) < 1e-9
+        _assert_rnea_derivatives(m, pm, pd, P, (q[i], qd[i], qdd[i]), (qp, vp, ap))
     # batched call equals the per-state ones
     J = tc.inverse_dynamics_jacobians(m, torch.tensor(q), torch.tensor(qd), torch.tensor(qdd))
     J1 = tc.inverse_dynamics_jacobians(m, torch.tensor(q[-1]), torch.tensor(qd[-1]), torch.tensor(qdd[-1]))
@@ -320,12 +325,7 @@ def test_rnea_derivatives_random_mjcf_trees_vs_pinocchio(seed, floating, tmp_pat
         tau_p = pin.rnea(pm, pd, qp, vp, ap)
         tau = tc.inverse_dynamics(m, torch.tensor(q[i]), torch.tensor(qd[i]), torch.tensor(qdd[i]))
         assert _rel(tau, tau_p[P]) < 1e-10
-        pin.computeRNEADerivatives(pm, pd, qp, vp, ap)
-        Mp = np.triu(pd.M) + np.triu(pd.M, 1).T
-        dq, dqd, dqdd = tc.inverse_dynamics_jacobians(m, torch.tensor(q[i]), torch.tensor(qd[i]), torch.tensor(qdd[i]))
-        assert _rel(dq, pd.dtau_dq[np.ix_(P, P)]) < 1e-9
-        assert _rel(dqd, pd.dtau_dv[np.ix_(P, P)]) < 1e-9
-        assert _rel(dqdd, Mp[np.ix_(P, P)]) < 1e-9
+        _assert_rnea_derivatives(m, pm, pd, P, (q[i], qd[i], qdd[i]), (qp, vp, ap))
 
 
 @pytest.mark.parametrize("frame,pin_frame", [("world", "LOCAL_WORLD_ALIGNED"), ("local", "LOCAL")])
