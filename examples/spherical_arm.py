@@ -234,9 +234,10 @@ class ArmProblem:
     ``set_grid(N)``: N steps (N + 1 samples, N even so t = 1 s is a sample). Each evaluation samples
     the spline at the grid, at the two Gauss points of every step (Magnus) and at t +- h_fd of the
     interior samples (psi_1_dot by central differences; psi_1_dot = 0 at the ends, where the shape
-    is at rest with zero acceleration)."""
+    is at rest with zero acceleration). The difference's O(h_fd^2) truncation error is the whole
+    residual base torque (3.7e-4 Nm at h_fd = 1e-5, 3.7e-6 Nm at 1e-6; roundoff takes over near 1e-7)."""
 
-    def __init__(self, model=None, n_ctrl=64, N=200, batch=1, dtype=torch.float64, h_fd=1e-5):
+    def __init__(self, model=None, n_ctrl=64, N=200, batch=1, dtype=torch.float64, h_fd=1e-6):
         self.model = build_model(dtype) if model is None else model
         self.dtype = dtype
         self.con = Connection(self.model)
@@ -502,14 +503,17 @@ def save_figures(fig_dir, t, tau, P_all, ee_all):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     os.makedirs(fig_dir, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 3.5))
     for k, nm in enumerate("xyz"):
         ax.plot(t, tau[:, k], label=f"tau_1{nm}")
+        ax2.plot(t, 1e3 * tau[:, k], label=f"tau_1{nm}")
     for s in (-TAU_BASE, TAU_BASE):
         ax.axhline(s, color="k", ls="--", lw=0.8)
     ax.set_ylim(-0.12, 0.12)
     ax.set_xlabel("t [s]"); ax.set_ylabel("base joint torque [Nm]"); ax.legend(); ax.grid(alpha=0.3)
-    ax.set_title(f"Base spherical joint torque (cf. Fig. 3): max |tau| = {np.abs(tau[:, :3]).max():.1e} Nm")
+    ax.set_title(f"Base spherical joint torque vs +-{TAU_BASE} Nm (cf. Fig. 3)")
+    ax2.set_xlabel("t [s]"); ax2.set_ylabel("base joint torque [mNm]"); ax2.grid(alpha=0.3)
+    ax2.set_title(f"zoom: max |tau| = {np.abs(tau[:, :3]).max():.1e} Nm")
     fig.tight_layout(); fig.savefig(os.path.join(fig_dir, "base_torque.png"), dpi=120); plt.close(fig)
 
     segs = hoop_segments()
@@ -620,7 +624,7 @@ def main(argv=None):
               f"MuJoCo max |tau_base| {np.abs(tau_mj[:, :3]).max():.2e} Nm")
         tm, dev = mujoco_replay(prob, 0)
         print("MuJoCo open-loop replay (RK4, dt 5e-4, midpoint torques): ee deviation " +
-              ", ".join(f"t={tk:.1f} s {dev[int(round(tk / tm[1]))]:.2e} m" for tk in (0.1, 0.25, 0.5, 1.0, 2.0)))
+              ", ".join(f"t={tk:g} s {dev[int(round(tk / tm[1]))]:.2e} m" for tk in (0.1, 0.25, 0.5, 1.0, 2.0)))
     if args.fd_gradient:  # at a stage-1 start (constraints violated, so every penalty term is active)
         fd_prob = ArmProblem(model, N=200, batch=1)
         tf = np.linspace(0.0, T_END, 801)

@@ -4,7 +4,7 @@ torque ~0 by torch_cmtm and by MuJoCo), the Magnus integration of the base again
 and a shortened end-to-end run.
 
 The full solve from random starts is the README command (``python examples/spherical_arm.py``, about
-8 minutes on one core); the end-to-end test here polishes its stored result
+9 minutes on one core); the end-to-end test here polishes its stored result
 (``examples/data/spherical_arm_shape.pt``, written by that command's ``--save-shape``) through the
 example's own final stage (``--quick``) and asserts every constraint on the saved output, recomputed
 independently (torch_cmtm and MuJoCo inverse dynamics, MuJoCo kinematics, distances from scratch)."""
@@ -176,8 +176,8 @@ def test_connection_zero_momentum_and_base_torque(model):
     tau_mj = sa.mujoco_inverse(q, qd, qdd)
     assert np.abs(tau_mj - tau).max() < 1e-9 * max(1.0, np.abs(tau).max())
     assert np.abs(tau[:, 3:]).max() > 1.0
-    assert np.abs(tau[:, :3]).max() < 1e-4 * np.abs(tau[:, 3:]).max()
-    assert np.abs(tau_mj[:, :3]).max() < 1e-4 * np.abs(tau[:, 3:]).max()
+    assert np.abs(tau[:, :3]).max() < 1e-5 * np.abs(tau[:, 3:]).max()
+    assert np.abs(tau_mj[:, :3]).max() < 1e-5 * np.abs(tau[:, 3:]).max()
     # the optimiser's torques (base at identity orientation) equal those of the full q
     assert np.allclose(s["e"]["tau"][0].numpy(), tau, atol=1e-10)
     # qd's base part is the rate of the integrated orientation (central differences on the fine grid)
@@ -241,7 +241,7 @@ def test_shortened_run_meets_every_constraint(quick_run, model):
     assert np.abs(tau_tc - tau).max() < 1e-9
     assert np.abs(tau_mj - tau).max() < 1e-9
     for tt in (tau_tc, tau_mj):
-        assert np.abs(tt[:, :3]).max() < sa.TAU_BASE
+        assert np.abs(tt[:, :3]).max() < 1e-4 * sa.TAU_BASE  # ~0 by construction, limit 0.1 Nm
         assert np.abs(tt[:, 3:]).max() < sa.TAU_OTHER
     # geometry from scratch: MuJoCo kinematics, numpy distances
     P, ee = _mj_points(q)
