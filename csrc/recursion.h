@@ -132,7 +132,7 @@ inline void body_force(const FlatModel<T>& m, int64_t b, const T* v, const T* a,
 
 // One sample of the forward pass (kinematics.body_states, then dynamics.body_forces when fj is not
 // null): relative poses Rr/pr, twists v, accelerations a, the parent's motion vp/ap seen in each body,
-// world poses when R/p are not null, inertial forces when f is not null (fj needs them: f may be null
+// world poses when R/p are not null, vp/ap when not null, inertial forces when f is not null (fj needs them: f may be null
 // only if the caller does not want them kept). Arrays are nb x {9, 3, 6} for this sample.
 template <typename T>
 inline void forward_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* qdd, const T* ba, T* R, T* p,
@@ -153,14 +153,16 @@ inline void forward_sample(const FlatModel<T>& m, const T* q, const T* qd, const
         for (int i = 0; i < 3; ++i) p[3 * b + i] = p[3 * par + i] + t[i];
       }
     }
+    T vpl[6], apl[6];  // the parent's motion seen in b, kept only when the caller asks (vp, ap not null)
     body_motion(m, b, Rrb, prb, par < 0 ? static_cast<const T*>(nullptr) : v + 6 * par,
-                par < 0 ? ba : a + 6 * par, qd + s, qdd + s, vp + 6 * b, ap + 6 * b, v + 6 * b, a + 6 * b);
+                par < 0 ? ba : a + 6 * par, qd + s, qdd + s, vp ? vp + 6 * b : vpl, ap ? ap + 6 * b : apl,
+                v + 6 * b, a + 6 * b);
+    if (fj != nullptr) {  // Eq. (18) while the body's motion is in registers
+      body_force(m, b, v + 6 * b, a + 6 * b, fj + 6 * b);
+      if (f != nullptr) sm::copy6(fj + 6 * b, f + 6 * b);
+    }
   }
   if (fj == nullptr) return;
-  for (int64_t b = 0; b < nb; ++b) {
-    body_force(m, b, v + 6 * b, a + 6 * b, fj + 6 * b);
-    if (f != nullptr) sm::copy6(fj + 6 * b, f + 6 * b);
-  }
   for (int64_t b = nb - 1; b > 0; --b) {  // children before parents (dynamics.body_forces)
     const int64_t par = m.parent[b];
     if (par >= 0) sm::add_transform_force(Rr + 9 * b, pr + 3 * b, fj + 6 * b, fj + 6 * par);

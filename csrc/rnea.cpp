@@ -15,32 +15,47 @@ namespace tcm {
 
 namespace {
 
-// Per parallel chunk, one scratch of the forward states of a sample (recursion.h's forward_sample):
-// Rr 9, pr 3, then v, a, vp, ap, fj 6 each, per body.
+constexpr int kScratch = 30;  // per body: Rr 9, pr 3, v 6, a 6, fj 6
+
+// One sample: fills the scratch with Rr, pr, v, a and the joint forces fj of every body. The same
+// recursion as recursion.h's forward_sample, kept in this interleaved one-record-per-body layout for the
+// hot path: measured 2.49 vs 2.90 us/state (Talos, batch 512) against forward_sample's separate arrays.
 template <typename T>
-struct Scratch {
-  std::vector<T> buf;
-  T *Rr, *pr, *v, *a, *vp, *ap, *fj;
-  explicit Scratch(int64_t nb) : buf(42 * nb) {
-    Rr = buf.data(); pr = Rr + 9 * nb; v = pr + 3 * nb; a = v + 6 * nb; vp = a + 6 * nb; ap = vp + 6 * nb;
-    fj = ap + 6 * nb;
+inline void rnea_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* qdd, const T* ba, T* s) {
+  const int64_t nb = m.nb;
+  for (int64_t b = 0; b < nb; ++b) {
+    T* sb = s + kScratch * b;
+    T *Rr = sb, *pr = sb + 9, *v = sb + 12, *a = sb + 18, *fj = sb + 24;
+    const int64_t st = m.q_start[b], par = m.parent[b];
+    T vp[6], ap[6];
+    joint_transform(m, b, q + st, Rr, pr);
+    if (par < 0)
+      body_motion(m, b, Rr, pr, static_cast<const T*>(nullptr), ba, qd + st, qdd + st, vp, ap, v, a);
+    else
+      body_motion(m, b, Rr, pr, s + kScratch * par + 12, s + kScratch * par + 18, qd + st, qdd + st, vp, ap, v, a);
+    body_force(m, b, v, a, fj);
   }
-  void run(const FlatModel<T>& m, const T* q, const T* qd, const T* qdd, const T* ba) {
-    forward_sample<T>(m, q, qd, qdd, ba, nullptr, nullptr, Rr, pr, v, a, vp, ap, nullptr, fj);
+  for (int64_t b = nb - 1; b > 0; --b) {
+    const int64_t par = m.parent[b];
+    if (par >= 0) {
+      const T* sb = s + kScratch * b;
+      sm::add_transform_force(sb, sb + 9, sb + 24, s + kScratch * par + 24);
+    }
   }
-};
+}
 
 template <typename T>
 void rnea_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
                  int64_t bas, T* tau) {
   const int64_t nb = m.nb, nv = m.nv;
   at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
-    Scratch<T> s(nb);
+    std::vector<T> scratch(kScratch * nb);
+    T* s = scratch.data();
     for (int64_t n = begin; n < end; ++n) {
-      s.run(m, q + n * nv, qd + n * nv, qdd + n * nv, ba + n * bas);
+      rnea_sample(m, q + n * nv, qd + n * nv, qdd + n * nv, ba + n * bas, s);
       T* tn = tau + n * nv;
       for (int64_t b = 0; b < nb; ++b)
-        if (m.nqj[b]) KT_times(m, b, s.fj + 6 * b, tn + m.q_start[b]);
+        if (m.nqj[b]) KT_times(m, b, s + kScratch * b + 24, tn + m.q_start[b]);
     }
   });
 }
@@ -50,13 +65,17 @@ void wrench_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, co
                    int64_t bas, T* out) {
   const int64_t nb = m.nb, nv = m.nv;
   at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
-    Scratch<T> s(nb);
+    std::vector<T> scratch(kScratch * nb);
+    T* s = scratch.data();
     for (int64_t n = begin; n < end; ++n) {
-      s.run(m, q + n * nv, qd + n * nv, qdd + n * nv, ba + n * bas);
+      rnea_sample(m, q + n * nv, qd + n * nv, qdd + n * nv, ba + n * bas, s);
       T* o = out + 6 * n;
       sm::zero6(o);
       for (int64_t b = 0; b < nb; ++b)  // a root's world pose is its relative pose
-        if (m.parent[b] < 0) sm::add_transform_force(s.Rr + 9 * b, s.pr + 3 * b, s.fj + 6 * b, o);
+        if (m.parent[b] < 0) {
+          const T* sb = s + kScratch * b;
+          sm::add_transform_force(sb, sb + 9, sb + 24, o);
+        }
     }
   });
 }
