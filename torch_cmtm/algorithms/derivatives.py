@@ -34,7 +34,8 @@ from typing import Optional, Tuple
 import torch
 
 from ..model import Model
-from ..spatial import cross_force_dual, cross_motion, transform_force, inv_transform_motion
+from ..spatial import A_inv, cross_force_dual, cross_motion, force_cross, inv_transform_motion, motion_cross, \
+    transform_force
 from ..so3 import vex
 from .dynamics import Forces, composite_inertias
 from .kinematics import BodyStates, _K_times
@@ -137,16 +138,11 @@ def dynamics_vjp(model: Model, bs: BodyStates, fr: Forces, qd: torch.Tensor, g_t
 # full Jacobians
 # ------------------------------------------------------------------------------------------------------
 
-def _mcross_mat(v: torch.Tensor) -> torch.Tensor:
-    from ..spatial import motion_cross
-    return motion_cross(v)
-
-
 def _Jbb_cols(model: Model, b: int, bs: BodyStates, qd: torch.Tensor):
     """Columns of ``J_(b,b)`` (Eq. 27) as (..., 18, n_b) blocks for (dq, dpsi, dpsi_dot)."""
     K = model.K[b].expand(bs.v.shape[:-2] + model.K[b].shape)
     vp, ap = bs.vp[..., b, :], bs.ap[..., b, :]
-    Vp, Ap, Vj = _mcross_mat(vp), _mcross_mat(ap), _mcross_mat(_vj(model, b, qd))
+    Vp, Ap, Vj = motion_cross(vp), motion_cross(ap), motion_cross(_vj(model, b, qd))
     Z = torch.zeros_like(K)
     jq = torch.cat((K, Vp @ K, (Ap - Vj @ Vp) @ K), -2)
     jpsi = torch.cat((Z, K, Vp @ K), -2)
@@ -171,16 +167,15 @@ def dynamics_jacobians(model: Model, bs: BodyStates, fr: Forces, qd: torch.Tenso
 
     Returns ``(dtau (..., 3, nv, nv), dwrench (..., 3, 6, nv))``, the leading 3 indexing dq, dqd, dqdd.
     """
-    from ..spatial import A_inv, force_cross
     nb, nv = model.nb, model.nv
     batch = bs.v.shape[:-2]
     dt, dev = bs.v.dtype, bs.v.device
     M = model.M.expand(batch + (nb, 6, 6))
     Mv = (M @ bs.v[..., None])[..., 0]
-    D = force_cross(Mv) + _mcross_mat(bs.v).transpose(-1, -2) @ M
+    D = force_cross(Mv) + motion_cross(bs.v).transpose(-1, -2) @ M
     B = A_inv(bs.pr, bs.Rr)  # (..., nb, 6, 6)
     Bt = B.transpose(-1, -2)
-    Vj = _mcross_mat(torch.stack([_vj(model, b, qd) for b in range(nb)], -2))
+    Vj = motion_cross(torch.stack([_vj(model, b, qd) for b in range(nb)], -2))
     # Eq. (33): composite Mh (the CRBA inertias) and Dh, leaves to root
     Mh = list(composite_inertias(model, bs).unbind(-3))
     Dh = list((-D).unbind(-3))
@@ -249,14 +244,13 @@ def state_jacobians(model: Model, bs: BodyStates, qd: torch.Tensor) -> torch.Ten
     nb, nv = model.nb, model.nv
     batch = bs.v.shape[:-2]
     out = torch.zeros(batch + (nb, 3, 18, nv), dtype=bs.v.dtype, device=bs.v.device)
-    from ..spatial import A_inv
     B = A_inv(bs.pr, bs.Rr)
     for b in range(nb):
         par = model.parent[b]
         if par >= 0:
             Bb = B[..., b, :, :].unsqueeze(-3)
             P = out[..., par, :, :, :]
-            Vj = _mcross_mat(_vj(model, b, qd)).unsqueeze(-3)
+            Vj = motion_cross(_vj(model, b, qd)).unsqueeze(-3)
             a_ = Bb @ P[..., 0:6, :]
             v_ = Bb @ P[..., 6:12, :]
             acc = Bb @ P[..., 12:, :] - Vj @ v_
