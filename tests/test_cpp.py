@@ -340,3 +340,30 @@ def test_model_cache_and_inertia_check():
     bad.M[1, 0, 1] += 0.5  # not a rigid-body inertia any more
     with pytest.raises(ValueError, match="rigid-body form"):
         _cpp.flat_model(bad)
+
+
+def test_cpu_calls_take_the_cpp_path(monkeypatch):
+    """Public functions on CPU tensors go through the C++ kernels (a broken build cannot hide behind the
+    pure-torch fallback): make the torch recursion raise and call everything once."""
+    if FORCED:
+        pytest.skip("TORCH_CMTM_FORCE_TORCH is set")
+    from torch_cmtm import backend
+    from torch_cmtm.algorithms import kinematics
+
+    m, _ = load_pair("talos")
+    q, qd, qdd = (torch.randn(4, m.nv, dtype=torch.float64) * 0.3 for _ in range(3))
+    assert backend.uses_cpp(q)
+
+    def boom(*a, **k):
+        raise AssertionError("the pure-torch recursion ran for CPU tensors")
+
+    monkeypatch.setattr(backend, "body_states", boom)
+    monkeypatch.setattr(kinematics, "body_states", boom)
+    tc.inverse_dynamics(m, q, qd, qdd)
+    tc.forward_kinematics(m, q, qd, qdd)
+    tc.external_wrench(m, q, qd, qdd)
+    tc.mass_matrix(m, q)
+    tc.inverse_dynamics_jacobians(m, q, qd, qdd)
+    x = q.clone().requires_grad_()
+    (tc.inverse_dynamics(m, x, qd, qdd).square().sum() + tc.forward_kinematics(m, x).p.sum()).backward()
+    assert torch.isfinite(x.grad).all()
