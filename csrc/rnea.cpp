@@ -44,38 +44,26 @@ inline void rnea_sample(const FlatModel<T>& m, const T* q, const T* qd, const T*
   }
 }
 
-template <typename T>
+// tau (Eq. 36) or, with kWrench, F_ex (Eq. 39) of every sample; out is (N, nv) or (N, 6).
+template <typename T, bool kWrench>
 void rnea_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
-                 int64_t bas, T* tau) {
+                 int64_t bas, T* out) {
   const int64_t nb = m.nb, nv = m.nv;
   at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
     std::vector<T> scratch(kScratch * nb);
     T* s = scratch.data();
     for (int64_t n = begin; n < end; ++n) {
       rnea_sample(m, q + n * nv, qd + n * nv, qdd + n * nv, ba + n * bas, s);
-      T* tn = tau + n * nv;
-      for (int64_t b = 0; b < nb; ++b)
-        if (m.nqj[b]) KT_times(m, b, s + kScratch * b + 24, tn + m.q_start[b]);
-    }
-  });
-}
-
-template <typename T>
-void wrench_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
-                   int64_t bas, T* out) {
-  const int64_t nb = m.nb, nv = m.nv;
-  at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
-    std::vector<T> scratch(kScratch * nb);
-    T* s = scratch.data();
-    for (int64_t n = begin; n < end; ++n) {
-      rnea_sample(m, q + n * nv, qd + n * nv, qdd + n * nv, ba + n * bas, s);
-      T* o = out + 6 * n;
-      sm::zero6(o);
-      for (int64_t b = 0; b < nb; ++b)  // a root's world pose is its relative pose
-        if (m.parent[b] < 0) {
-          const T* sb = s + kScratch * b;
-          sm::add_transform_force(sb, sb + 9, sb + 24, o);
-        }
+      if (kWrench) {
+        T* o = out + 6 * n;
+        sm::zero6(o);
+        for (int64_t b = 0; b < nb; ++b)  // a root's world pose is its relative pose
+          if (m.parent[b] < 0) sm::add_transform_force(s + kScratch * b, s + kScratch * b + 9, s + kScratch * b + 24, o);
+      } else {
+        T* tn = out + n * nv;
+        for (int64_t b = 0; b < nb; ++b)
+          if (m.nqj[b]) KT_times(m, b, s + kScratch * b + 24, tn + m.q_start[b]);
+      }
     }
   });
 }
@@ -89,8 +77,7 @@ at::Tensor run(const char* fn, const at::Tensor& ints, const at::Tensor& reals, 
   at::Tensor out = at::empty({N, kWrench ? int64_t(6) : nv}, q.options());
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "torch_cmtm_rnea", [&] {
     const auto m = view_model<scalar_t>(ints, reals);
-    auto k = kWrench ? wrench_kernel<scalar_t> : rnea_kernel<scalar_t>;
-    k(m, N, q.data_ptr<scalar_t>(), qd.data_ptr<scalar_t>(), qdd.data_ptr<scalar_t>(), ba.data_ptr<scalar_t>(),
+    rnea_kernel<scalar_t, kWrench>(m, N, q.data_ptr<scalar_t>(), qd.data_ptr<scalar_t>(), qdd.data_ptr<scalar_t>(), ba.data_ptr<scalar_t>(),
       bas, out.data_ptr<scalar_t>());
   });
   return out;
