@@ -129,20 +129,25 @@ def dynamics_vjp(model: Model, bs, fr, qd: torch.Tensor, g_tau: Optional[torch.T
     return tuple(o.reshape(batch + (model.nv,)) for o in out)
 
 
-def rnea_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
-             g_tau: Optional[torch.Tensor], g_F: Optional[torch.Tensor]):
-    """:func:`dynamics_vjp` from the inputs: each sample's forward states are recomputed in a scratch
-    buffer (checkpointing), so the autograd Function saves only (q, qd, qdd). Each result is (..., nv)."""
-    fn = "torch_cmtm rnea_vjp"
+def _state_args(fn: str, model: Model, q, qd, qdd, base_acc):
+    """(batch, flattener, (ints, reals, q, qd, qdd, base_acc)) for the kernels that run the forward pass."""
     _need()
     batch, dt = tuple(q.shape[:-1]), q.dtype
     F = lambda name, x, inner: _flat(fn, name, x, batch, inner, dt)
     ints, reals = flat_model(model, dt)
     ba = _cpp._base_acc(fn, base_acc, batch, math.prod(batch))
+    return batch, F, (ints, reals, F("q", q, (model.nq,)), F("qd", qd, (model.nv,)), F("qdd", qdd, (model.nv,)),
+                      ba.detach())
+
+
+def rnea_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
+             g_tau: Optional[torch.Tensor], g_F: Optional[torch.Tensor]):
+    """:func:`dynamics_vjp` from the inputs: each sample's forward states are recomputed in a scratch
+    buffer (checkpointing), so the autograd Function saves only (q, qd, qdd). Each result is (..., nv)."""
+    batch, F, args = _state_args("torch_cmtm rnea_vjp", model, q, qd, qdd, base_acc)
     gt = None if g_tau is None else F("g_tau", g_tau, (model.nv,))
     gF = None if g_F is None else F("g_F", g_F, (6,))
-    out = torch.ops.torch_cmtm.rnea_vjp(ints, reals, F("q", q, (model.nq,)), F("qd", qd, (model.nv,)),
-                                        F("qdd", qdd, (model.nv,)), ba.detach(), gt, gF)
+    out = torch.ops.torch_cmtm.rnea_vjp(*args, gt, gF)
     return tuple(o.reshape(batch + (model.nv,)) for o in out)
 
 
@@ -160,14 +165,8 @@ def coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Ten
 def rnea_jacobians(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor):
     """:func:`dynamics_jacobians` from the inputs, the forward states computed per sample in C++:
     ``(dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``."""
-    fn = "torch_cmtm rnea_jacobians"
-    _need()
-    batch, dt = tuple(q.shape[:-1]), q.dtype
-    F = lambda name, x, inner: _flat(fn, name, x, batch, inner, dt)
-    ints, reals = flat_model(model, dt)
-    ba = _cpp._base_acc(fn, base_acc, batch, math.prod(batch))
-    dtau, dF = torch.ops.torch_cmtm.rnea_jacobians(ints, reals, F("q", q, (model.nq,)), F("qd", qd, (model.nv,)),
-                                                   F("qdd", qdd, (model.nv,)), ba.detach())
+    batch, _, args = _state_args("torch_cmtm rnea_jacobians", model, q, qd, qdd, base_acc)
+    dtau, dF = torch.ops.torch_cmtm.rnea_jacobians(*args)
     nv = model.nv
     return dtau.reshape(batch + (3, nv, nv)), dF.reshape(batch + (3, 6, nv))
 
