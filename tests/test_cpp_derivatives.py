@@ -147,6 +147,28 @@ def test_jacobians_match_reference(name, dtype):
             _close(cd.state_jacobians(m, bs, qd), der.state_jacobians(m, bs, qd), TOL[dtype])
 
 
+@pytest.mark.parametrize("name", ROBOTS)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fused_jacobians_match_reference(name, dtype):
+    """rnea_jacobians (forward states computed per sample in C++, what inverse_dynamics_jacobians runs on
+    CPU) equals the reference built from saved states, non-contiguous inputs included."""
+    m0 = _model(name)
+    for shape in SHAPES:
+        n = int(np.prod(shape)) if shape else 1
+        q, qd, qdd = (torch.tensor(x, dtype=dtype).reshape(tuple(shape) + (-1,))
+                      for x in oracles.random_state(m0, n, seed=20 + len(shape)))
+        m = m0.to(dtype)
+        ba = torch.tensor([0.1, 0.2, 9.81, 0, 0, 0], dtype=dtype)
+        bs = body_states(m, q, qd, qdd, ba.expand(tuple(shape) + (6,)))
+        rt, rF = der.dynamics_jacobians(m, bs, dyn.body_forces(m, bs), qd)
+        qdd_nc = torch.stack((qdd, -qdd), -1)[..., 0]  # same values, a non-contiguous (stride 2) view
+        assert not qdd_nc.is_contiguous()
+        dt, dF = cd.rnea_jacobians(m, q, qd, qdd_nc, ba)
+        assert dt.shape == rt.shape and dF.shape == rF.shape
+        _close(dt, rt, TOL[dtype])
+        _close(dF, rF, TOL[dtype])
+
+
 def test_jacobians_are_the_vjps():
     """The full Jacobians contracted with a cotangent equal the O(n) VJP (two independent C++ paths)."""
     m, bs, fr, qd = _states(_model("talos"), (4,), torch.float64, seed=3)

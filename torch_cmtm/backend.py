@@ -104,6 +104,9 @@ def fused_dynamics_ok(*ts) -> bool:
     return _cpp_der_ok(*ts) and uses_cpp(ts[0]) and hasattr(_cppd, "rnea_vjp")
 
 
+# The state-based dispatchers below serve the saved-state path (a forward that ran on the torch
+# reference, any device, or inside torch.func); on CPU with the extension, DynamicsFn and the Jacobian
+# functions take the fused kernels (rnea_vjp, rnea_jacobians) through fused_dynamics_ok instead.
 def dynamics_vjp(m, bs, fr, qd, g_tau, g_F):
     if _cpp_der_ok(qd, bs.v, g_tau, g_F):
         return _cppd.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
