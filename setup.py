@@ -7,7 +7,8 @@ build. Install the CPU torch first, then build against it without build isolatio
     pip install --no-build-isolation -e .            # or: pip install --no-build-isolation -e .[test]
 
 ``TORCH_CMTM_NO_EXT=1`` skips the extension (pure-torch install); ``MAX_JOBS`` bounds the parallel
-compile jobs (default 2).
+compile jobs (default 2); ``TORCH_CMTM_VARIANTS=avx2`` (or ``portable``) builds only one of the two
+variants, for quicker development builds.
 """
 import glob
 import os
@@ -33,9 +34,14 @@ def _ext_modules():
     common = ["-O3", "-g0", "-fopenmp", "-fno-math-errno"]
     # The same sources twice: a portable build, and one with AVX2 + FMA that torch_cmtm/_cpp.py loads
     # instead when torch reports the CPU capable of it (only one of the two is ever imported).
+    variants = (("portable", "torch_cmtm._C", []), ("avx2", "torch_cmtm._C_avx2", ["-mavx2", "-mfma"]))
+    wanted = os.environ.get("TORCH_CMTM_VARIANTS", "portable,avx2").split(",")
+    unknown = set(wanted) - {v[0] for v in variants}
+    if unknown:
+        raise RuntimeError(f"TORCH_CMTM_VARIANTS: unknown variant(s) {sorted(unknown)} (known: portable, avx2)")
     exts = [CppExtension(name=name, sources=sources, include_dirs=[os.path.join(HERE, "csrc")],
                          extra_compile_args=common + flags, extra_link_args=["-fopenmp"])
-            for name, flags in (("torch_cmtm._C", []), ("torch_cmtm._C_avx2", ["-mavx2", "-mfma"]))]
+            for key, name, flags in variants if key in wanted]
     return exts, {"build_ext": BuildExtension.with_options(use_ninja=True)}
 
 
