@@ -22,9 +22,9 @@ import numpy as np
 import torch
 from torch.autograd.function import once_differentiable
 
-from .geometry import Box, Capsule, Mesh, Obstacle, Sphere
+from .geometry import Box, Capsule, Cylinder, Mesh, Obstacle, Sphere
 
-__all__ = ["fcl_signed_distance", "fcl_object"]
+__all__ = ["fcl_signed_distance", "fcl_object", "fcl_pair_distance", "FCLPairSet"]
 
 
 def _fcl():
@@ -61,6 +61,9 @@ def fcl_object(ob: Obstacle):
     elif isinstance(ob, Box):
         h = 2 * ob.half_extents
         obj = fcl.CollisionObject(fcl.Box(h[0], h[1], h[2]), fcl.Transform(ob.R, ob.center))
+    elif isinstance(ob, Cylinder):
+        R = _frame_z((ob.p1 - ob.p0) / ob.length)
+        obj = fcl.CollisionObject(fcl.Cylinder(ob.radius, ob.length), fcl.Transform(R, (ob.p0 + ob.p1) / 2))
     elif isinstance(ob, Mesh):
         bvh = fcl.BVHModel()
         bvh.beginModel(len(ob.vertices), len(ob.faces))
@@ -171,3 +174,244 @@ def fcl_signed_distance(c: torch.Tensor, radius, obstacles: Sequence[Obstacle]) 
     if r.dim() == 0:
         r = r.expand(c.shape[:-1])
     return _FCLDistance.apply(c, r, tuple(obstacles))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Pairs of shapes fixed in links (or in the world): distances and their gradient w.r.t. the link poses.
+#
+# python-fcl conventions checked here (python-fcl 0.7, random poses): for two primitives, and for a mesh
+# given first, ``nearest_points`` are world points in the order of the objects; with the mesh second they
+# come swapped, and for a mesh and a sphere in local frames. Meshes are therefore always passed first, and a
+# sphere against a mesh is the existing point query (the centre, then minus the radius).
+#
+# Accuracy: fcl's distances are exact (to rounding) for mesh-mesh, mesh-box, box-box and every pair with a
+# sphere, and for two capsules; pairs with a cylinder (and capsule-box, which the closed form handles)
+# go through libccd's GJK: typically 1e-7, at worst ~1e-4 of the distance (measured against dense sampling).
+# When fcl reports contact it gives no depth; the depth then comes from fcl's signed distance (EPA) on
+# convex stand-ins of both shapes: boxes, capsules and spheres themselves, a cylinder as a 64-sided prism
+# (its EPA on true cylinders fails), a mesh as its convex hull (exact for convex meshes, deeper than the
+# mesh for concave ones). A watertight mesh that contains the other shape without touching it (fcl:
+# positive distance) is detected by the winding number of one point of the other shape and treated as a
+# penetration; for an open mesh this cannot be decided and the distance stays positive.
+
+_PRISM_SIDES = 64
+
+
+def _local_frame(ob: Obstacle):
+    """The fcl geometry of a shape in its own frame and that frame's pose ``(R0, p0)`` in the shape's
+    coordinates (the link frame for a link shape)."""
+    fcl = _fcl()
+    g = ob.__dict__.get("_fcl_geom")
+    if g is not None:
+        return g
+    I = np.eye(3)
+    if isinstance(ob, Sphere):
+        g = (fcl.Sphere(ob.radius), I, ob.center)
+    elif isinstance(ob, (Capsule, Cylinder)):
+        L = ob.length
+        if L == 0.0:  # a capsule of length 0 (a cylinder always has a length)
+            g = (fcl.Sphere(ob.radius), I, ob.p0)
+        else:
+            R = _frame_z((ob.p1 - ob.p0) / L)
+            geom = fcl.Capsule(ob.radius, L) if isinstance(ob, Capsule) else fcl.Cylinder(ob.radius, L)
+            g = (geom, R, (ob.p0 + ob.p1) / 2)
+    elif isinstance(ob, Box):
+        h = 2 * ob.half_extents
+        g = (fcl.Box(h[0], h[1], h[2]), ob.R, ob.center)
+    elif isinstance(ob, Mesh):
+        bvh = fcl.BVHModel()
+        bvh.beginModel(len(ob.vertices), len(ob.faces))
+        bvh.addSubModel(ob.vertices, ob.faces)
+        bvh.endModel()
+        g = (bvh, I, np.zeros(3))
+    else:
+        raise TypeError(f"no fcl geometry for shape type {type(ob).__name__}")
+    ob.__dict__["_fcl_geom"] = g
+    return g
+
+
+def _convex(vertices: np.ndarray, faces: np.ndarray):
+    fcl = _fcl()
+    flat = np.hstack((np.full((len(faces), 1), 3), faces)).astype(np.int64).ravel()
+    return fcl.Convex(np.ascontiguousarray(vertices, dtype=np.float64), len(faces), flat)
+
+
+def _proxy_geom(ob: Obstacle):
+    """The convex stand-in used for penetration depths (same frame as :func:`_local_frame`)."""
+    g = ob.__dict__.get("_fcl_proxy")
+    if g is not None:
+        return g
+    geom, R0, p0 = _local_frame(ob)
+    if isinstance(ob, Cylinder):
+        a = np.linspace(0.0, 2 * np.pi, _PRISM_SIDES, endpoint=False)
+        ring = np.stack((ob.radius * np.cos(a), ob.radius * np.sin(a)), 1)
+        h = ob.length / 2
+        V = np.concatenate((np.c_[ring, np.full(len(a), -h)], np.c_[ring, np.full(len(a), h)]))
+        import trimesh
+        hull = trimesh.Trimesh(V, process=False).convex_hull
+        g = _convex(np.asarray(hull.vertices), np.asarray(hull.faces))
+    elif isinstance(ob, Mesh):
+        g = _convex(*ob.convex_hull())
+    else:
+        g = geom
+    ob.__dict__["_fcl_proxy"] = g
+    return g
+
+
+def _anchor(ob: Obstacle) -> np.ndarray:
+    """One point of the shape (its coordinates), for the containment test."""
+    if isinstance(ob, Sphere):
+        return ob.center
+    if isinstance(ob, Box):
+        return ob.center
+    if isinstance(ob, (Capsule, Cylinder)):
+        return (ob.p0 + ob.p1) / 2
+    return ob.vertices[0]
+
+
+class FCLPairSet:
+    """python-fcl objects for ``pairs`` of ``shapes`` and the per-sample loop over them.
+
+    ``shapes``: shape objects, each in the coordinates of the frame (link or world) whose pose is given per
+    sample. ``pairs``: ``(a, b)`` indices into ``shapes``. Objects are built once; only their transforms
+    change between samples.
+    """
+
+    def __init__(self, shapes: Sequence[Obstacle], pairs: Sequence[tuple]):
+        fcl = _fcl()
+        self.shapes = list(shapes)
+        self.pairs = [(int(a), int(b)) for a, b in pairs]
+        self._objs, self._local = [], []
+        for ob in self.shapes:
+            geom, R0, p0 = _local_frame(ob)
+            self._objs.append(fcl.CollisionObject(geom, fcl.Transform()))
+            self._local.append((np.asarray(R0, dtype=np.float64), np.asarray(p0, dtype=np.float64)))
+        self._proxies: Dict[int, object] = {}
+        self._point = fcl.CollisionObject(fcl.Sphere(0.0), fcl.Transform())
+        self._req = fcl.DistanceRequest(enable_nearest_points=True)
+        self._req_signed = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
+        for k, (a, b) in enumerate(self.pairs):
+            ka, kb = self.shapes[a].kind, self.shapes[b].kind
+            if "halfspace" in (ka, kb):
+                raise TypeError("FCLPairSet: half-spaces have closed forms only")
+
+    def _proxy(self, s: int):
+        obj = self._proxies.get(s)
+        if obj is None:
+            fcl = _fcl()
+            obj = self._proxies[s] = fcl.CollisionObject(_proxy_geom(self.shapes[s]), fcl.Transform())
+        return obj
+
+    def compute(self, R: np.ndarray, p: np.ndarray):
+        """Distances ``(N, K)``, unit normals ``n (N, K, 3)`` and world witness points ``wa, wb (N, K, 3)``
+        for frame poses ``R (N, S, 3, 3)``, ``p (N, S, 3)``: ``d = n . (wb - wa)`` to first order, and
+        moving shape b along ``n`` increases ``d``."""
+        fcl = _fcl()
+        N, K = R.shape[0], len(self.pairs)
+        D, Nrm = np.empty((N, K)), np.zeros((N, K, 3))
+        WA, WB = np.empty((N, K, 3)), np.empty((N, K, 3))
+        used = sorted({s for pr in self.pairs for s in pr})
+        for i in range(N):
+            poses = {}
+            for s in used:
+                R0, p0 = self._local[s]
+                Rw, pw = R[i, s] @ R0, R[i, s] @ p0 + p[i, s]
+                poses[s] = (Rw, pw)
+                self._objs[s].setTransform(fcl.Transform(Rw, pw))
+            for k, (a, b) in enumerate(self.pairs):
+                D[i, k], Nrm[i, k], WA[i, k], WB[i, k] = self._pair(a, b, poses, R[i], p[i])
+        return D, Nrm, WA, WB
+
+    def _pair(self, a, b, poses, R, p):
+        A, B = self.shapes[a], self.shapes[b]
+        if B.kind == "mesh" and A.kind != "mesh":
+            d, n, wb, wa = self._pair(b, a, poses, R, p)
+            return d, -n, wa, wb
+        fcl = _fcl()
+        if A.kind == "mesh" and B.kind == "sphere":
+            c = R[b] @ B.center + p[b]
+            self._point.setTranslation(c)
+            res = fcl.DistanceResult()
+            d0 = fcl.distance(self._objs[a], self._point, self._req, res)
+            Rm, pm = poses[a]
+            pts = [Rm @ x + pm for x in res.nearest_points] + list(res.nearest_points)
+            w = _pick(pts, c, d0, (0, 2, 1, 3))
+            s = -1.0 if A.signed and A.inside(((c - pm) @ Rm)[None])[0] else 1.0
+            return s * d0 - B.radius, s * _unit(c - w), w, c
+        res = fcl.DistanceResult()
+        d = fcl.distance(self._objs[a], self._objs[b], self._req, res)
+        if d > 0 and not self._contained(a, b, poses):
+            wa, wb = np.array(res.nearest_points[0]), np.array(res.nearest_points[1])
+            return d, _unit(wb - wa), wa, wb
+        # contact: the depth from the convex stand-ins
+        pa, pb = self._proxy(a), self._proxy(b)
+        pa.setTransform(fcl.Transform(*poses[a]))
+        pb.setTransform(fcl.Transform(*poses[b]))
+        res = fcl.DistanceResult()
+        d = fcl.distance(pa, pb, self._req_signed, res)
+        wa, wb = np.array(res.nearest_points[0]), np.array(res.nearest_points[1])
+        if not (np.isfinite(d) and abs(d) < 1e30):
+            raise RuntimeError(f"fcl: no penetration depth between {A!r} and {B!r} (signed distance {d})")
+        if d > 0:  # touching within fcl's tolerance: the stand-ins are apart
+            return d, _unit(wb - wa), wa, wb
+        return d, _unit(wa - wb), wa, wb
+
+    def _contained(self, a, b, poses) -> bool:
+        """Whether one shape lies inside a watertight mesh without touching its surface."""
+        for m, o in ((a, b), (b, a)):
+            M = self.shapes[m]
+            if M.kind == "mesh" and M.signed:
+                Ro, po = poses[o]
+                R0, p0 = self._local[o]
+                x = Ro @ (R0.T @ (_anchor(self.shapes[o]) - p0)) + po  # the anchor in the world
+                Rm, pm = poses[m]
+                if M.inside(((x - pm) @ Rm)[None])[0]:
+                    return True
+        return False
+
+
+class _FCLPairDistance(torch.autograd.Function):
+    """Distances of shape pairs from frame poses; backward from the witness points (each moves rigidly
+    with its frame: ``dd = n . (dw_b - dw_a)``, ``dw = dp + dR r`` with ``r`` the witness point in the
+    frame's coordinates)."""
+
+    @staticmethod
+    def forward(ctx, R, p, pairset):
+        shape = p.shape[:-2]
+        S = p.shape[-2]
+        Rn = R.detach().to("cpu", torch.float64).reshape(-1, S, 3, 3).numpy()
+        pn = p.detach().to("cpu", torch.float64).reshape(-1, S, 3).numpy()
+        D, Nrm, WA, WB = pairset.compute(Rn, pn)
+        ia = np.array([a for a, _ in pairset.pairs], dtype=np.int64)
+        ib = np.array([b for _, b in pairset.pairs], dtype=np.int64)
+        # witness points in the coordinates of their frames: r = R^T (w - p)
+        ra = np.einsum("nkji,nkj->nki", Rn[:, ia], WA - pn[:, ia])
+        rb = np.einsum("nkji,nkj->nki", Rn[:, ib], WB - pn[:, ib])
+        kw = dict(dtype=p.dtype, device=p.device)
+        ctx.save_for_backward(*(torch.as_tensor(x, **kw) for x in (Nrm, ra, rb)))
+        ctx.ia, ctx.ib, ctx.shape, ctx.S = torch.as_tensor(ia, device=p.device), torch.as_tensor(ib, device=p.device), shape, S
+        return torch.as_tensor(D, **kw).reshape(shape + (len(pairset.pairs),))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        n, ra, rb = ctx.saved_tensors
+        K = n.shape[1]
+        g = grad.reshape(-1, K, 1) * n                          # (N, K, 3)
+        gp = g.new_zeros(g.shape[0], ctx.S, 3)
+        gp.index_add_(1, ctx.ib, g)
+        gp.index_add_(1, ctx.ia, -g)
+        gR = g.new_zeros(g.shape[0], ctx.S, 3, 3)
+        gR.index_add_(1, ctx.ib, g[..., :, None] * rb[..., None, :])
+        gR.index_add_(1, ctx.ia, -g[..., :, None] * ra[..., None, :])
+        return gR.reshape(ctx.shape + (ctx.S, 3, 3)), gp.reshape(ctx.shape + (ctx.S, 3)), None
+
+
+def fcl_pair_distance(R: torch.Tensor, p: torch.Tensor, pairset: FCLPairSet) -> torch.Tensor:
+    """Signed distances ``(..., K)`` of the pairs of ``pairset`` for frame poses ``R (..., S, 3, 3)``,
+    ``p (..., S, 3)`` (one per shape of the set); differentiable in ``R`` and ``p``."""
+    S = len(pairset.shapes)
+    if R.shape[-3:] != (S, 3, 3) or p.shape[-2:] != (S, 3) or R.shape[:-3] != p.shape[:-2]:
+        raise ValueError(f"fcl_pair_distance: poses must be (..., {S}, 3, 3) and (..., {S}, 3), got "
+                         f"{tuple(R.shape)} and {tuple(p.shape)}")
+    return _FCLPairDistance.apply(R, p, pairset)
