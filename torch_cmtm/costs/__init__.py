@@ -12,11 +12,12 @@ from .base import Context, Cost, Term, max_violation, total_penalty
 from .balance import WrenchLimit, ZMPSupport
 from .collision import ObstacleDistance, SelfCollision
 from .fcl_distance import fcl_signed_distance
-from .geometry import Box, Capsule, Mesh, Obstacle, Sphere
+from .geometry import Box, Capsule, Cylinder, HalfSpace, Mesh, Obstacle, Sphere
 from .limits import JointPositionLimit, JointVelocityLimit, TorqueLimit
 from .points import ViaPoint
 from .smoothness import Smoothness
 
 __all__ = ["Context", "Term", "Cost", "total_penalty", "max_violation", "TorqueLimit", "JointPositionLimit",
            "JointVelocityLimit", "ViaPoint", "ObstacleDistance", "SelfCollision", "ZMPSupport", "WrenchLimit",
-           "Smoothness", "Sphere", "Capsule", "Box", "Mesh", "Obstacle", "fcl_signed_distance"]
+           "Smoothness", "Sphere", "Capsule", "Box", "Cylinder", "HalfSpace", "Mesh", "Obstacle",
+           "fcl_signed_distance"]
