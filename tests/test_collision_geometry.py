@@ -449,3 +449,16 @@ def test_errors_unreadable_mesh_model_mismatch_and_inputs(tmp_path, panda):
         tc.load_collision_geometry(p, "model")
     with pytest.raises(TypeError, match="expected a path"):
         tc.load_collision_geometry(3, m)
+
+
+def test_readme_collision_snippet_runs(talos):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    text = open(os.path.join(root, "README.md"), encoding="utf-8").read()
+    code = re.search(r"```python\n(.*?)```", text.split("## Collision geometry", 1)[1], re.S).group(1)
+    code = code.replace('"talos_reduced.urdf"', repr(erd_path("talos_data/robots/talos_reduced.urdf")))
+    m, _, _, excl = talos
+    ns = {"tc": tc, "model": m, "erd_robots_folder": ERD, "srdf_pairs": excl}
+    exec(compile(code, "README.md", "exec"), ns)  # noqa: S102 - our own documentation
+    q = _srdf_state(m, "talos_data/srdf/talos.srdf", "half_sitting")[None, None]
+    q[..., 2] = 1.1  # standing above the floor
+    assert float(tc.costs.max_violation(ns["terms"], Context(m, q))) == 0.0

@@ -89,7 +89,8 @@ def test_closed_forms_against_brute_force():
     Vb = corners @ bx.R.T + bx.center
     db = cf.sd_box_halfspace(torch.as_tensor(bx.center), torch.as_tensor(bx.R), torch.as_tensor(bx.half_extents), n, o)
     assert abs(float(db) - (Vb @ FLOOR.normal - o).min()) < 1e-15
-    dc = cf.sd_cylinder_halfspace(torch.as_tensor(cyl.p0), torch.as_tensor(cyl.p1), torch.tensor(cyl.radius, dtype=D), n, o)
+    dc = cf.sd_cylinder_halfspace(torch.as_tensor(cyl.p0), torch.as_tensor(cyl.p1), torch.tensor(cyl.radius, dtype=D),
+                                  n, o)
     assert abs(float(dc) - (tm.vertices @ FLOOR.normal - o).min()) < 0.05 * (1 - np.cos(np.pi / 2048)) + 1e-15
 
 

@@ -75,7 +75,8 @@ def test_humanoid_shapes_are_mujoco_geoms(humanoid):
                 elif ob.kind == "sphere":
                     assert np.abs(w.center - x).max() < 1e-12
                 else:
-                    assert ob.kind == "halfspace" and np.allclose(w.normal, X[:, 2]) and abs(w.offset - X[:, 2] @ x) < 1e-12
+                    assert ob.kind == "halfspace" and np.allclose(w.normal, X[:, 2])
+                    assert abs(w.offset - X[:, 2] @ x) < 1e-12
 
 
 @pytest.mark.parametrize("crouch", [False, True])
@@ -156,6 +157,7 @@ def test_mjcf_mesh_box_cylinder_against_fcl_on_mujoco_placements():
     assert [ob.name for ob in geo["a"]] == ["m", "c"] and geo["b"][0].kind == "box"
     assert [ob.kind for ob in geo["world"]] == ["halfspace", "box"]
     assert [ob.name for ob in tc.load_collision_geometry(mj, m, groups=[3])["a"]] == ["c"]
+    assert [ob.name for ob in tc.load_collision_geometry(MESH_XML.encode(), m)["a"]] == ["m", "c"]
     mesh = geo["a"][0]
     assert mesh.kind == "mesh" and mesh.signed  # MuJoCo collides the convex hull
     wall = geo["world"][1]
@@ -201,7 +203,8 @@ def test_mjcf_unsupported_geometry_and_model_mismatch():
     (em,) = [ob for ob in tc.load_collision_geometry(ell, m, ellipsoid="mesh")["a"] if ob.name == "c"]
     r = np.linalg.norm((em.vertices - [0, 0.2, 0]) / [0.04, 0.1, 0.05], axis=1)
     assert em.kind == "mesh" and np.allclose(r, 1.0)
-    hf = MESH_XML.replace('<mesh name="tet"', '<hfield name="h" nrow="2" ncol="2" size="1 1 0.1 0.1"/>\n    <mesh name="tet"')
+    hfield = '<hfield name="h" nrow="2" ncol="2" size="1 1 0.1 0.1"/>\n    <mesh name="tet"'
+    hf = MESH_XML.replace('<mesh name="tet"', hfield)
     hf = hf.replace('<geom name="wall"', '<geom name="hf" type="hfield" hfield="h"/>\n    <geom name="wall"')
     mh = tc.load_mjcf(hf)
     with pytest.raises(tc.ModelError, match=r"geom 'hf' of body 'world' has unsupported geometry hfield"):

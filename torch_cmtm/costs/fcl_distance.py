@@ -389,7 +389,8 @@ class _FCLPairDistance(torch.autograd.Function):
         rb = np.einsum("nkji,nkj->nki", Rn[:, ib], WB - pn[:, ib])
         kw = dict(dtype=p.dtype, device=p.device)
         ctx.save_for_backward(*(torch.as_tensor(x, **kw) for x in (Nrm, ra, rb)))
-        ctx.ia, ctx.ib, ctx.shape, ctx.S = torch.as_tensor(ia, device=p.device), torch.as_tensor(ib, device=p.device), shape, S
+        ctx.ia, ctx.ib = torch.as_tensor(ia, device=p.device), torch.as_tensor(ib, device=p.device)
+        ctx.shape, ctx.S = shape, S
         return torch.as_tensor(D, **kw).reshape(shape + (len(pairset.pairs),))
 
     @staticmethod

@@ -352,6 +352,9 @@ def load_collision_geometry(path_or_xml, model: Model, package_dirs: Optional[Se
     if root.tag == "mujoco":
         from .mjcf import compile_mjcf
 
-        return _mjcf_shapes(compile_mjcf(path_or_xml), model, groups, ellipsoid)
+        src = path_or_xml
+        if isinstance(src, bytes):  # MuJoCo compiles text or paths
+            src = src.decode("utf-8-sig")
+        return _mjcf_shapes(compile_mjcf(src), model, groups, ellipsoid)
     raise ModelError(f"load_collision_geometry: {path or 'XML text'} is neither URDF (<robot>) nor MJCF "
                      f"(<mujoco>): root element <{root.tag}>")
