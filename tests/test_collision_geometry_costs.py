@@ -285,3 +285,24 @@ def test_transformed_shapes_keep_distances():
         if k == "open_mesh":
             continue
         assert (ob.signed_distance(x) - ob.transformed(R, p).signed_distance(xw)).abs().max() < 1e-12, k
+
+
+def test_shape_inside_a_watertight_mesh_penetrates():
+    """fcl measures a mesh as its surface (a small box deep inside: positive distance); a watertight mesh
+    contains it, so the pair penetrates (depth from the convex stand-ins); an open mesh cannot say."""
+    import fcl
+
+    shell = trimesh.creation.icosphere(subdivisions=3, radius=0.2)
+    small = Box([0, 0, 0], [0.01, 0.02, 0.015])
+    R, p = torch.eye(3, dtype=D).expand(1, 2, 3, 3), torch.tensor([[[0.0, 0, 0], [0.03, -0.02, 0.01]]], dtype=D)
+    closed = ShapePairs([(0, Mesh(shell)), (1, small)], [(0, 1)])(R, p)[0, 0]
+    bvh = fcl.BVHModel()
+    bvh.beginModel(len(shell.vertices), len(shell.faces))
+    bvh.addSubModel(np.asarray(shell.vertices), np.asarray(shell.faces))
+    bvh.endModel()
+    surface = fcl.distance(fcl.CollisionObject(bvh, fcl.Transform()),
+                           fcl.CollisionObject(fcl.Box(0.02, 0.04, 0.03), fcl.Transform(np.array([0.03, -0.02, 0.01]))),
+                           fcl.DistanceRequest(), fcl.DistanceResult())
+    assert surface > 0.1 and closed < -0.15          # depth ~ the distance to leave the shell
+    opened = ShapePairs([(0, Mesh(shell, signed=False)), (1, small)], [(0, 1)])(R, p)[0, 0]
+    assert abs(float(opened) - surface) < 1e-12
