@@ -173,7 +173,8 @@ class SelfCollision(Term):
     skipped; ``skip_adjacent`` also skips pairs on bodies joined by a joint (parent and child), by default
     for shapes (``(link, shape)`` entries or a dict) and not for a list of sphere tuples (their original
     behaviour). ``exclude`` lists further pairs, as shape indices ``(i, j)`` or link names ``(link_a,
-    link_b)`` (every pair between the two links). ``self.pairs`` lists the pairs kept."""
+    link_b)`` (every pair between the two links). ``self.pairs`` lists the pairs kept. ``backend`` as for
+    :class:`ObstacleDistance`."""
 
     name = who = "SelfCollision"
 

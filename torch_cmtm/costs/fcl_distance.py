@@ -1,4 +1,5 @@
-"""Sphere-to-obstacle distances through python-fcl, as a ``torch.autograd.Function``.
+"""Distances through python-fcl as ``torch.autograd.Function``s: spheres to obstacles
+(:func:`fcl_signed_distance`) and pairs of shapes fixed in links (:func:`fcl_pair_distance`, below).
 
 Forward: for every sphere (centre ``c``, radius ``r``) and obstacle, ``fcl.distance`` with nearest points.
 Backward: ``d(distance)/dc`` is the unit normal ``(c - p_o) / |c - p_o|`` from the obstacle's nearest point
@@ -290,9 +291,8 @@ class FCLPairSet:
         self._point = fcl.CollisionObject(fcl.Sphere(0.0), fcl.Transform())
         self._req = fcl.DistanceRequest(enable_nearest_points=True)
         self._req_signed = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
-        for k, (a, b) in enumerate(self.pairs):
-            ka, kb = self.shapes[a].kind, self.shapes[b].kind
-            if "halfspace" in (ka, kb):
+        for a, b in self.pairs:
+            if "halfspace" in (self.shapes[a].kind, self.shapes[b].kind):
                 raise TypeError("FCLPairSet: half-spaces have closed forms only")
 
     def _proxy(self, s: int):
