@@ -1,12 +1,40 @@
 """torch_cmtm: differentiable robot kinematics and dynamics with the comprehensive motion
-transformation matrix (CMTM) of Ayusawa & Yoshida."""
+transformation matrix (CMTM) of Ayusawa & Yoshida.
+
+The top-level namespace holds the models, loaders, kinematics and dynamics functions, their analytic
+Jacobians and the switches; the subpackages ``costs``, ``optim``, ``trajectory``, ``spatial``,
+``so3``, ``loaders`` and ``algorithms`` are attributes of it after ``import torch_cmtm``. Conventions
+(spatial vectors, frames, joint coordinates, tangent perturbations): the conventions page of the
+documentation (docs/conventions.md).
+"""
 from . import so3, spatial
 from .model import FIXED, FREE, PRISMATIC, REVOLUTE, SPHERICAL, Model, ModelBuilder, ModelError
 from .loaders import MujocoStateMap, load_mjcf, load_urdf
 from .api import (FKResult, bias_forces, center_of_mass, external_wrench, forward_kinematics,
                   inverse_dynamics, joint_forces, mass_matrix, zmp)
-from .backend import get_backend, get_gradient_mode, gradient_mode, set_backend, set_gradient_mode
+from .backend import (get_backend, get_gradient_mode, gradient_mode, set_backend, set_gradient_mode,
+                      use_backend)
 from .jacobians import (center_of_mass_jacobians, external_wrench_jacobians, inverse_dynamics_jacobians,
                         link_jacobian, link_state_jacobians, zmp_jacobians)
+from ._cpp import ExtensionWarning
+from ._config import config, show_config
+from . import algorithms, costs, loaders, optim, trajectory
 
 __version__ = "0.1.0"
+
+__all__ = [
+    # models and loaders
+    "Model", "ModelBuilder", "ModelError", "load_urdf", "load_mjcf", "MujocoStateMap",
+    "FIXED", "REVOLUTE", "PRISMATIC", "SPHERICAL", "FREE",
+    # kinematics and dynamics
+    "FKResult", "forward_kinematics", "inverse_dynamics", "joint_forces", "external_wrench", "zmp",
+    "center_of_mass", "mass_matrix", "bias_forces",
+    # analytic Jacobians
+    "inverse_dynamics_jacobians", "external_wrench_jacobians", "zmp_jacobians", "link_state_jacobians",
+    "center_of_mass_jacobians", "link_jacobian",
+    # switches and diagnostics
+    "set_backend", "get_backend", "use_backend", "set_gradient_mode", "get_gradient_mode", "gradient_mode",
+    "ExtensionWarning", "config", "show_config",
+    # subpackages
+    "so3", "spatial", "algorithms", "loaders", "costs", "optim", "trajectory",
+]

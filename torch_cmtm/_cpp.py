@@ -16,10 +16,10 @@ The model is packed once into two flat tensors, cached as ``model._cpp`` (layout
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Tuple
 
 import torch
-
 
 
 def _load():
@@ -34,19 +34,39 @@ def _load():
         try:
             return importlib.import_module(name), None
         except Exception as e:  # noqa: BLE001 - depends on the build
-            err = err or e
+            if err is None or isinstance(err, ModuleNotFoundError):  # keep the most telling error
+                err = e
     return None, err
+
+
+class ExtensionWarning(RuntimeWarning):
+    """Issued once, at import, when the C++ extension ``torch_cmtm._C`` did not load: every call then
+    takes the (slower on CPU) pure-torch path. Not issued when ``TORCH_CMTM_FORCE_TORCH=1`` or
+    ``TORCH_CMTM_NO_EXT=1`` is set (the pure-torch path on purpose)."""
+
+
+def _flag(name: str) -> bool:
+    return os.environ.get(name, "0") not in ("", "0")
 
 
 _C, _LOAD_ERROR = _load()
 
-_forced_torch = os.environ.get("TORCH_CMTM_FORCE_TORCH", "0") not in ("", "0")
+_forced_torch = _flag("TORCH_CMTM_FORCE_TORCH")
 
-__all__ = ["available", "load_error", "supports", "flat_model", "forward", "link_kinematics", "rnea",
-           "external_wrench", "mass_matrix"]
+if _C is None and not (_forced_torch or _flag("TORCH_CMTM_NO_EXT")):
+    warnings.warn(f"torch_cmtm: the C++ extension torch_cmtm._C did not load ({type(_LOAD_ERROR).__name__}: "
+                  f"{_LOAD_ERROR}); every call takes the pure-torch path, which is slower on the CPU. Build it "
+                  "against the installed torch with `pip install --no-build-isolation -e .` in the source "
+                  "checkout (see README.md); set TORCH_CMTM_FORCE_TORCH=1 (or TORCH_CMTM_NO_EXT=1 for a "
+                  "pure-torch install) to use the pure-torch path without this warning.",
+                  ExtensionWarning, stacklevel=2)
+
+__all__ = ["ExtensionWarning", "available", "variant", "load_error", "supports", "flat_model", "forward",
+           "link_kinematics", "rnea", "external_wrench", "mass_matrix"]
 
 
 def available() -> bool:
+    """Whether the C++ kernels serve calls: the extension loaded and ``TORCH_CMTM_FORCE_TORCH`` is not set."""
     return _C is not None and not _forced_torch
 
 
@@ -58,6 +78,7 @@ def variant() -> str:
 
 
 def load_error():
+    """The exception that stopped the extension from loading (``None`` when it loaded)."""
     return _LOAD_ERROR
 
 

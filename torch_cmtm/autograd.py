@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 
 from . import so3
+from ._compat import in_functorch_transform, is_functorch_wrapped
 from .algorithms import derivatives as der
 from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
@@ -68,9 +69,9 @@ def _forward_impl():
 def _check_no_double_backward(*grads):
     """``create_graph=True`` runs backward with grad mode on: the result would miss the dependence of the
     saved forward states on the inputs, so refuse (torch.func transforms pass wrapped grads and are fine)."""
-    if not torch.is_grad_enabled() or torch._C._functorch.peek_interpreter_stack() is not None:
+    if not torch.is_grad_enabled() or in_functorch_transform():
         return
-    if any(t is not None and torch._C._functorch.is_functorch_wrapped_tensor(t) for t in grads):
+    if any(t is not None and is_functorch_wrapped(t) for t in grads):
         return
     if any(t is not None for t in grads):
         raise RuntimeError("torch_cmtm: double backward (Hessians) through the analytic Jacobians is not "

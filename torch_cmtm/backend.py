@@ -11,66 +11,125 @@ pure-autograd twin for gradients.
 from __future__ import annotations
 
 import contextlib
+import threading
 
 import torch
 
 from . import _cpp
 from . import _cpp_derivatives as _cppd
+from ._compat import is_functorch_wrapped
 from .algorithms import derivatives as der
 from .algorithms import dynamics as dyn
 from .algorithms.kinematics import BodyStates, body_states, link_states
 
 __all__ = ["set_gradient_mode", "get_gradient_mode", "gradient_mode", "set_backend", "get_backend",
-           "uses_cpp"]
+           "use_backend", "uses_cpp"]
 
-_GRAD_MODE = "analytic"
-_BACKEND = "auto"
+_GRAD_MODES = ("analytic", "autograd")
+_BACKENDS = ("auto", "torch", "cpp")
+
+
+class _Switches(threading.local):
+    """The two switches, one copy per thread: every thread starts from the defaults, and a switch set
+    in one thread (or a ``with`` block there) never changes what another thread computes."""
+
+    grad_mode = "analytic"
+    backend = "auto"
+
+
+_STATE = _Switches()
 
 
 def set_gradient_mode(mode: str) -> None:
-    """``"analytic"`` (custom backward from the paper's Jacobians) or ``"autograd"`` (the pure-autograd twin)."""
-    global _GRAD_MODE
-    if mode not in ("analytic", "autograd"):
+    """Select how gradients are computed, for the calling thread.
+
+    Args:
+        mode: ``"analytic"`` (the default: custom backward passes from the paper's Jacobians) or
+            ``"autograd"`` (the pure-autograd twin: autograd through the very same torch recursions,
+            for tests and benchmarks).
+
+    The setting is thread-local (other threads keep their own, starting from ``"analytic"``); prefer
+    the :func:`gradient_mode` context manager, which restores the previous mode.
+    """
+    if mode not in _GRAD_MODES:
         raise ValueError(f"gradient mode must be 'analytic' or 'autograd', got {mode!r}")
-    _GRAD_MODE = mode
+    _STATE.grad_mode = mode
 
 
 def get_gradient_mode() -> str:
-    return _GRAD_MODE
+    """The calling thread's gradient mode: ``"analytic"`` or ``"autograd"`` (see :func:`set_gradient_mode`)."""
+    return _STATE.grad_mode
 
 
 @contextlib.contextmanager
 def gradient_mode(mode: str):
-    old = _GRAD_MODE
+    """Context manager: gradient mode ``mode`` (see :func:`set_gradient_mode`) inside the block, in the
+    calling thread only; the previous mode is restored on exit, exceptions included.
+
+    >>> import torch_cmtm as tc
+    >>> with tc.gradient_mode("autograd"):
+    ...     tc.get_gradient_mode()
+    'autograd'
+    >>> tc.get_gradient_mode()
+    'analytic'
+    """
+    old = _STATE.grad_mode
     set_gradient_mode(mode)
     try:
         yield
     finally:
-        set_gradient_mode(old)
+        _STATE.grad_mode = old
 
 
 def set_backend(name: str) -> None:
-    """``"auto"`` (C++ for CPU tensors when built), ``"torch"`` (pure torch everywhere) or ``"cpp"``
-    (C++ required: raises if the extension did not load)."""
-    global _BACKEND
-    if name not in ("auto", "torch", "cpp"):
+    """Select the implementation of the forward passes, for the calling thread.
+
+    Args:
+        name: ``"auto"`` (the default: the C++ extension for CPU tensors when it is built, the pure-torch
+            reference otherwise), ``"torch"`` (the pure-torch reference everywhere) or ``"cpp"`` (like
+            ``"auto"``, but raises at once if the extension did not load).
+
+    The setting is thread-local; prefer the :func:`use_backend` context manager.
+    """
+    if name not in _BACKENDS:
         raise ValueError(f"backend must be 'auto', 'torch' or 'cpp', got {name!r}")
     if name == "cpp" and not _cpp.available():
         raise RuntimeError(f"the C++ extension torch_cmtm._C is not available: {_cpp.load_error()}")
-    _BACKEND = name
+    _STATE.backend = name
 
 
 def get_backend() -> str:
-    return _BACKEND
+    """The calling thread's backend: ``"auto"``, ``"torch"`` or ``"cpp"`` (see :func:`set_backend`)."""
+    return _STATE.backend
+
+
+@contextlib.contextmanager
+def use_backend(name: str):
+    """Context manager: backend ``name`` (see :func:`set_backend`) inside the block, in the calling
+    thread only; the previous backend is restored on exit, exceptions included.
+
+    >>> import torch_cmtm as tc
+    >>> with tc.use_backend("torch"):
+    ...     tc.get_backend()
+    'torch'
+    >>> tc.get_backend()
+    'auto'
+    """
+    old = _STATE.backend
+    set_backend(name)
+    try:
+        yield
+    finally:
+        _STATE.backend = old
 
 
 def _wrapped(t: torch.Tensor) -> bool:
-    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+    return is_functorch_wrapped(t)
 
 
 def uses_cpp(q: torch.Tensor) -> bool:
     """Whether a forward pass on ``q`` goes through the C++ extension."""
-    return _BACKEND != "torch" and _cpp.available() and q.device.type == "cpu" and not _wrapped(q)
+    return _STATE.backend != "torch" and _cpp.available() and q.device.type == "cpu" and not _wrapped(q)
 
 
 def _needs_grad(*ts) -> bool:
@@ -78,7 +137,7 @@ def _needs_grad(*ts) -> bool:
 
 
 def _twin(*ts) -> bool:
-    return _GRAD_MODE == "autograd" and _needs_grad(*ts)
+    return _STATE.grad_mode == "autograd" and _needs_grad(*ts)
 
 
 # ---- primitives used by the autograd Functions ------------------------------------------------------
@@ -95,7 +154,7 @@ def forward_states(m, q, qd, qdd, base_acc, with_forces: bool):
 def _cpp_der_ok(*ts) -> bool:
     """C++ derivative kernels apply to CPU tensors outside torch.func transforms (cotangents included:
     under jacrev they are wrapped while the saved states are not)."""
-    return _BACKEND != "torch" and _cppd.available() and all(
+    return _STATE.backend != "torch" and _cppd.available() and all(
         t.device.type == "cpu" and not _wrapped(t) for t in ts if t is not None)
 
 

@@ -6,6 +6,7 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from ._compat import is_functorch_wrapped, tensor_version
 from .model import Model
 
 __all__ = ["check_state", "model_for"]
@@ -13,7 +14,7 @@ __all__ = ["check_state", "model_for"]
 
 def _wrapped(t: torch.Tensor) -> bool:
     """Inside torch.func transforms values cannot be inspected (no data-dependent checks there)."""
-    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+    return is_functorch_wrapped(t)
 
 
 def _all_finite(x: torch.Tensor) -> bool:
@@ -93,8 +94,8 @@ def gravity_acc(model: Model, gravity, like: torch.Tensor) -> torch.Tensor:
     if gravity is None:  # the model's own (cast with the model): built once
         g = model.gravity
         cached = model.__dict__.get("_gravity_acc")
-        if cached is None or cached[0] is not g or cached[1] != g._version:  # rebuilt if gravity changes
-            cached = model._gravity_acc = (g, g._version, torch.cat((-g, torch.zeros_like(g)), -1))
+        if cached is None or cached[0] is not g or cached[1] != tensor_version(g):  # rebuilt if gravity changes
+            cached = model._gravity_acc = (g, tensor_version(g), torch.cat((-g, torch.zeros_like(g)), -1))
         return cached[2].expand(like.shape[:-1] + (6,))
     g = torch.as_tensor(gravity, dtype=like.dtype, device=like.device)
     if g.shape[-1:] != (3,):

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import torch
 
+from .._compat import is_functorch_wrapped
 from ..model import Model
 from ..spatial import cross_force_dual, transform_force
 from .kinematics import BodyStates
@@ -60,7 +61,7 @@ def external_wrench_from(model: Model, bs: BodyStates, fj: torch.Tensor) -> torc
 def zmp_from_wrench(F: torch.Tensor, plane_height=0.0, eps: float = 1e-9) -> torch.Tensor:
     """Eq. (40) on the plane z = h: ``x = -(n_y - h f_x)/f_z``, ``y = (n_x + h f_y)/f_z``."""
     fz = F[..., 2]
-    if not torch._C._functorch.is_functorch_wrapped_tensor(fz) and bool((fz.abs() <= eps).any()):
+    if not is_functorch_wrapped(fz) and bool((fz.abs() <= eps).any()):
         raise ValueError("zmp: the vertical component of the external wrench is (close to) zero "
                          f"(min |f_z| = {float(fz.abs().min()):.3g} N): the ZMP is undefined "
                          "(no gravity, or a free fall?)")
