@@ -1,6 +1,6 @@
 // Fixed-size 3-vector / 3x3 / 6-vector arithmetic on raw arrays (row-major), the structured forms of
 // torch_cmtm/spatial.py. Everything is inline and allocation-free so the per-body recursions stay in
-// registers / on the stack. Spatial vectors are [linear; angular] (DESIGN.md).
+// registers / on the stack. Spatial vectors are [linear; angular] (docs/conventions.md).
 #pragma once
 
 #include <cmath>

@@ -7,7 +7,7 @@ and stops at [1 0 0] (t = 2 s) with zero joint velocities and accelerations. Six
 obstacles (four cylinders, diameter 0.1 m, length 0.4 m, centre lines forming a 0.4 m square) sit at
 0.4 m and 0.8 m along x, y and z. Constraints: |tau| < 0.1 Nm on the base joint, < 20 Nm on the
 others; every joint centre 2..5 at least 0.15 m from every cylinder's centre line; joint centres
-pairwise at least 0.1 m apart (DESIGN.md's reading of the paper).
+pairwise at least 0.1 m apart (constraints on the joint centres only, as the paper states them).
 
 How this differs from the paper, honestly. The paper parameterises all five joints by B-splines of
 rotation vectors and penalises the base torque. Here only the *shape* (joints 2..5, 12 rotation-vector
@@ -22,7 +22,7 @@ motion with the base held. With no gravity the base torque is the rate of change
 momentum about the origin (checked in the tests), so tau_base = 0 by construction and the 0.1 Nm
 constraint holds with a wide margin; what is left to the optimiser is the geometry and the via points,
 i.e. choosing shape loops whose zero-momentum holonomy turns the arm z -> y -> x, like a falling cat
-(DESIGN.md: the arm cannot simply swing - its angular momentum must stay ~0 - and no 0.2 m link can
+(the arm cannot simply swing - its angular momentum must stay ~0 - and no 0.2 m link can
 cross a hoop's centre line, so the joints slide out through the holes, fold, and the folded arm
 reorients by shape changes). The full-coordinate formulation with a penalised base torque stalled at
 0.46 Nm here. The base orientation R_1 is integrated from psi_1 by the 4th-order (two-point Gauss)

@@ -143,5 +143,5 @@ def pin_external_wrench(pm, pd):
 
 
 def zmp_np(F: np.ndarray, h: float = 0.0) -> np.ndarray:
-    """DESIGN.md: ZMP on z = h from F_ex = [f; n] (world, about the origin)."""
+    """ZMP on z = h from F_ex = [f; n] (world, about the origin), as docs/conventions.md defines it."""
     return np.array([-(F[4] - h * F[0]) / F[2], (F[3] + h * F[1]) / F[2]])

@@ -1,5 +1,5 @@
 """The spatial algebra and SO(3) helpers against independent references (finite differences, matrix
-exponentials, SciPy, Pinocchio), float64, including the facts DESIGN.md lists."""
+exponentials, SciPy, Pinocchio), float64, including the identities docs/conventions.md lists."""
 from __future__ import annotations
 
 import numpy as np
@@ -45,7 +45,7 @@ def close(a, b, tol, what=""):
 E6 = torch.eye(6, dtype=DT)
 
 
-# ---- DESIGN.md's checked facts ------------------------------------------------------------------------
+# ---- the identities of docs/conventions.md --------------------------------------------------------------
 def test_cmtm_is_second_order_jet_of_A():
     """X(A, v, dv) = [[A,0,0],[A_dot,A,0],[A_ddot/2,A_dot,A]] where A(t) = A0 Exp(t v + t^2/2 dv) is a
     curve with body twist v and twist rate dv at t = 0; A_dot, A_ddot by central differences."""
@@ -69,7 +69,7 @@ def test_cmtm_is_second_order_jet_of_A():
         close(X[:, blk[0], blk[1]], Z, 0.0, "zero blocks")
     close(X[:, 6:12, 6:12], A0, 1e-12, "diag")
     close(X[:, 12:, 6:12], X[:, 6:12, :6], 0.0, "Toeplitz")
-    # and the closed forms of DESIGN.md
+    # and the closed forms of docs/conventions.md
     Vx = sp.motion_cross(v)
     close(A_dot, A0 @ Vx, 1e-7, "A_dot = A[v.]")
     close(A_ddot, A0 @ (sp.motion_cross(dv) + Vx @ Vx), 1e-5, "A_ddot = A([dv.] + [v.]^2)")

@@ -32,10 +32,12 @@ class FKResult:
 
     @property
     def twist(self) -> torch.Tensor:
+        """The body twist ``[v; w]`` (..., L, 6) of every link, in the link frame."""
         return torch.cat((self.v, self.w), -1)
 
     @property
     def acc(self) -> torch.Tensor:
+        """The body acceleration ``[dv; dw]`` (..., L, 6), the time derivative of :attr:`twist` (link frame)."""
         return torch.cat((self.dv, self.dw), -1)
 
     @property
@@ -75,7 +77,8 @@ def external_wrench(model: Model, q, qd, qdd, gravity=None) -> torch.Tensor:
 
 
 def zmp(model: Model, q, qd, qdd, plane_height: float = 0.0, gravity=None) -> torch.Tensor:
-    """Zero-moment point (..., 2) on the plane ``z = plane_height`` (Eq. 40 generalised, DESIGN.md)."""
+    """Zero-moment point (..., 2) on the plane ``z = plane_height`` (Eq. 40 generalised; the formula is on
+    the conventions page, docs/conventions.md)."""
     m, q, qd, qdd = check_state(model, "zmp", q, qd, qdd, need=("q", "qd", "qdd"))
     F = backend.external_wrench(m, q, qd, qdd, gravity_acc(m, gravity, q))
     return dyn.zmp_from_wrench(F, plane_height)

@@ -4,8 +4,8 @@ Two Functions cover every public quantity:
   - :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
     anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
   - :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
-Backward passes are the O(n) VJPs of :mod:`torch_cmtm.algorithms.derivatives`, in the tangent coordinates
-of DESIGN.md, then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
+Backward passes are the O(n) VJPs of :mod:`torch_cmtm.algorithms.derivatives`, in the local tangent
+coordinates of docs/conventions.md, then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
 Both support ``torch.func`` (``setup_context`` + ``generate_vmap_rule``) so ``jacrev``/``vmap`` work.
 Double backward (Hessians) is not supported and raises.
 """
@@ -85,11 +85,13 @@ class KinematicsFn(torch.autograd.Function):
 
     @staticmethod
     def forward(q, qd, qdd, model, base_acc):
+        """The body states of one forward pass, as the tuple of :class:`~torch_cmtm.algorithms.kinematics.BodyStates`."""
         bs = _forward_impl().forward_states(model, q, qd, qdd, base_acc, with_forces=False)[0]
         return tuple(bs)
 
     @staticmethod
     def setup_context(ctx, inputs, output):
+        """Save ``q``, ``qd`` and the states; the relative poses and the intermediates are not differentiable."""
         q, qd, qdd, model, base_acc = inputs
         ctx.model = model
         ctx.set_materialize_grads(False)  # unused outputs get no zero-filled grads
@@ -98,6 +100,7 @@ class KinematicsFn(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gR, gp, gRr, gpr, gv, ga, gvp, gap):
+        """The VJP of the body poses, twists and accelerations (``fk_vjp``), mapped to the coordinates passed."""
         _check_no_double_backward(gR, gp, gv, ga)
         q, qd, *saved = ctx.saved_tensors
         bs = BodyStates(*saved)
@@ -119,6 +122,7 @@ class DynamicsFn(torch.autograd.Function):
 
     @staticmethod
     def forward(q, qd, qdd, model, base_acc, which):
+        """``(tau, F_ex)``, followed by the saved states when the forward ran on the torch reference."""
         impl = _forward_impl()
         if impl.fused_dynamics_ok(q, qd, qdd):
             tau = impl._cpp.rnea(model, q, qd, qdd, base_acc) if which != "wrench" else q.new_empty(0)
@@ -132,6 +136,7 @@ class DynamicsFn(torch.autograd.Function):
 
     @staticmethod
     def setup_context(ctx, inputs, output):
+        """Save the inputs (and the states of a torch-reference forward); only tau and F_ex are differentiable."""
         q, qd, qdd, model, base_acc, which = inputs
         ctx.model = model
         ctx.set_materialize_grads(False)  # the saved intermediates never get (zero-filled) grads
@@ -141,6 +146,7 @@ class DynamicsFn(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_tau, g_F, *unused):
+        """The VJP of ``(tau, F_ex)`` (``dynamics_vjp``, or the recomputing C++ ``rnea_vjp``) in the coordinates passed."""
         _check_no_double_backward(g_tau, g_F)
         q, qd, qdd, base_acc, *saved = ctx.saved_tensors
         if g_tau is None and g_F is None:

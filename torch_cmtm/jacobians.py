@@ -1,5 +1,5 @@
 """Public analytic Jacobians (seed Eqs. 27, 32, 38, 41-42), with respect to the tangent coordinates
-``dchi = [dq; dpsi; dpsi_dot]`` of DESIGN.md (Pinocchio's convention), or to the coordinates passed
+``dchi = [dq; dpsi; dpsi_dot]`` of the conventions page, docs/conventions.md (Pinocchio's convention), or to the coordinates passed
 (rotation vectors) with ``tangent=False``. Computed by the paper's recursions, not by autograd.
 """
 from __future__ import annotations

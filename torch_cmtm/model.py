@@ -10,7 +10,7 @@ axis: the URDF picture) by :class:`ModelBuilder`, which
 
 Each body ``b`` has one joint to its parent body ``parent[b]`` (``-1``: the world); the pose of the body
 in its parent is ``A(p0[b], R0[b]) exp(K_b q_b)`` (Eq. 22's ``K``: the joint axes in the body frame).
-Coordinates and velocities follow DESIGN.md: spherical joints use rotation vectors and local angular
+Coordinates and velocities follow the conventions page (docs/conventions.md): spherical joints use rotation vectors and local angular
 velocities, free joints ``[p_world, rotation vector]`` and ``[R^T p_dot, w_local]``.
 """
 from __future__ import annotations
@@ -90,11 +90,16 @@ class _Joint:
 class ModelBuilder:
     """Programmatic construction of a :class:`Model` from links and joints (the URDF picture).
 
+    ``add_link`` and ``add_joint`` return the builder, so calls chain:
+
     >>> b = ModelBuilder()
-    >>> b.add_link("base")
-    >>> b.add_link("l1", mass=1.0, com=(0, 0, 0.1), inertia=np.eye(3) * 1e-2)
-    >>> b.add_joint("j1", "revolute", "base", "l1", xyz=(0, 0, 0.2), axis=(0, 0, 1))
+    >>> b = b.add_link("base").add_link("l1", mass=1.0, com=(0, 0, 0.1), inertia=np.eye(3) * 1e-2)
+    >>> b = b.add_joint("j1", "revolute", "base", "l1", xyz=(0, 0, 0.2), axis=(0, 0, 1))
     >>> model = b.build()
+    >>> model
+    Model('robot': 2 bodies, 2 links, nq=1, nv=1, joints: 1 revolute)
+    >>> model.joint_names, model.link_names
+    (['j1'], ['base', 'l1'])
     """
 
     def __init__(self, gravity: Sequence[float] = (0.0, 0.0, -9.81), name: str = "robot"):
@@ -139,6 +144,19 @@ class ModelBuilder:
     # ------------------------------------------------------------------------------------------------
     def build(self, floating_base: bool = False, root_link: Optional[str] = None,
               dtype: torch.dtype = torch.float64) -> "Model":
+        """The :class:`Model` of the link graph built so far (the builder is left unchanged).
+
+        Args:
+            floating_base: add a free joint (``"root_joint"``, 6 coordinates ``[p_world, rotation
+                vector]``) between the world and the root link.
+            root_link: re-root the tree at this link (the revolute/prismatic/fixed joints on the path
+                from the old root are reversed); default: the graph's own root.
+            dtype: dtype of the model's tensors.
+
+        Raises:
+            ModelError: unknown link names, several roots, closed kinematic loops, or a re-rooting path
+                through a spherical or free joint.
+        """
         links, joints = dict(self.links), {k: _Joint(**vars(j)) for k, j in self.joints.items()}
         for j in joints.values():
             for side in (j.parent, j.child):
@@ -341,14 +359,17 @@ class Model:
     # ---- public helpers -----------------------------------------------------------------------------
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of the model's tensors (``M``, ``R0``, ...); change it with :meth:`to`."""
         return self.M.dtype
 
     @property
     def device(self) -> torch.device:
+        """The device of the model's tensors; change it with :meth:`to`."""
         return self.M.device
 
     @property
     def total_mass(self) -> float:
+        """The sum of the masses of every body (fixed-base root included)."""
         return float(self.M[:, 0, 0].sum())
 
     def _body_of_joint(self, name: str) -> int:

@@ -1,6 +1,6 @@
 """Spatial algebra of the CMTM framework, batched over leading dimensions.
 
-Conventions (DESIGN.md): spatial vectors are ``[linear; angular]``; ``A(p, R)`` maps a body-frame twist
+Conventions (docs/conventions.md): spatial vectors are ``[linear; angular]``; ``A(p, R)`` maps a body-frame twist
 to the parent frame; ``[v .]`` is the motion cross product; forces ``[force; moment]``.
 
 The dense 6x6 / 18x18 matrices here are the paper's objects; the recursions in

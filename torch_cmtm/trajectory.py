@@ -16,7 +16,7 @@ coefficients: ``y^(k)(t) = B^(k)(t) c`` with basis matrices ``B^(k)`` (T, n) com
 * :class:`JointTrajectory` — maps a coordinate curve to a model's ``(q, qd, qdd)``: spherical and free
   joints are rotation vectors ``r`` with ``psi = Jr(r) r_dot`` and ``psi_dot = Jr r_ddot + Jr_dot r_dot``
   (``R^T R_dot = [psi x]``); a free joint's linear velocity is ``R^T p_dot`` with body-frame derivative
-  ``R^T p_ddot - w x (R^T p_dot)`` (DESIGN.md conventions).
+  ``R^T p_ddot - w x (R^T p_dot)`` (the conventions of docs/conventions.md).
 """
 from __future__ import annotations
 
@@ -269,6 +269,7 @@ class Fourier(_LinearCurve):
         self.coef = nn.Parameter(init.expand(*self.batch_shape, n, dim).clone())
 
     def coefficients(self):
+        """The coefficients ``[a_0, a_1..a_K, b_1..b_K]`` (*batch, 1 + 2 K, dim) (the parameter ``coef``)."""
         return self.coef
 
     def _basis_np(self, t, order):
@@ -300,6 +301,7 @@ class Polynomial(_LinearCurve):
         self.coef = nn.Parameter(init.expand(*self.batch_shape, degree + 1, dim).clone())
 
     def coefficients(self):
+        """The coefficients ``c_0..c_degree`` (*batch, degree + 1, dim) (the parameter ``coef``)."""
         return self.coef
 
     def _basis_np(self, t, order):

@@ -90,7 +90,7 @@ def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str]
 
 
 def gravity_acc(model: Model, gravity, like: torch.Tensor) -> torch.Tensor:
-    """The base acceleration ``[-g; 0]`` (DESIGN.md), gravity overridable per call."""
+    """The base acceleration ``[-g; 0]`` (docs/conventions.md), gravity overridable per call."""
     if gravity is None:  # the model's own (cast with the model): built once
         g = model.gravity
         cached = model.__dict__.get("_gravity_acc")

@@ -1,7 +1,7 @@
 """Inverse dynamics on top of the CMTM forward pass (pure torch reference).
 
 - link inertial forces ``f_b = M_b dv_b - [v_b .]^T M_b v_b`` (Eq. 18), gravity entering as the base
-  acceleration ``-g`` (DESIGN.md);
+  acceleration ``-g`` (the conventions page, docs/conventions.md);
 - joint constraint forces ``f_b^{p(b)} = f_b + sum_{c in C(b)} A_c^{b -T} f_c^{b}`` (the force balance
   behind Eq. 31), torques ``tau_b = K_b^T f_b^{p(b)}`` (Eq. 36);
 - the external wrench ``F_ex = f_W^{p(W)}`` (Eq. 39) in world coordinates about the origin, ZMP (Eq. 40
@@ -23,11 +23,14 @@ __all__ = ["Forces", "body_forces", "external_wrench_from", "zmp_from_wrench", "
 
 
 class Forces(NamedTuple):
+    """Per-body forces ``[force; moment]`` in the body frame, about the body origin."""
+
     f: torch.Tensor   # (..., nb, 6) inertial force of each body (Eq. 18), body frame
     fj: torch.Tensor  # (..., nb, 6) joint constraint force f_b^{p(b)} (Eq. 31), body frame
 
 
 def body_forces(model: Model, bs: BodyStates) -> Forces:
+    """Inertial forces ``f_b`` (Eq. 18) and joint constraint forces ``f_b^{p(b)}`` (Eq. 31) of every body."""
     Mv = (model.M @ bs.v[..., None])[..., 0]
     f = (model.M @ bs.a[..., None])[..., 0] - cross_force_dual(bs.v, Mv)  # Eq. (18)
     fjs = list(f.unbind(-2))

@@ -1,7 +1,7 @@
 """Forward kinematics by CMTM products (pure torch reference).
 
-The world CMTM of body b is the chain product ``X_b = X_{p(b)} X_b^{p(b)}`` (Eq. 10). By DESIGN.md's
-composition identity, the product of ``X(A1, v1, a1) X(A2, v2, a2)`` has velocity ``A2^-1 v1 + v2`` and
+The world CMTM of body b is the chain product ``X_b = X_{p(b)} X_b^{p(b)}`` (Eq. 10). By the
+composition identity of docs/conventions.md, the product of ``X(A1, v1, a1) X(A2, v2, a2)`` has velocity ``A2^-1 v1 + v2`` and
 acceleration ``A2^-1 a1 + a2 + [(A2^-1 v1) .] v2``; with the joint's relative CMTM
 ``X(A_rel(q), K psi, K psi_dot)`` this is the recursion below, written on 3-vectors instead of 18x18
 matrices (the test suite checks it against the dense product of :func:`torch_cmtm.spatial.cmtm`).

@@ -55,6 +55,7 @@ class ZMPSupport(Term):
         self.margin = float(margin)
 
     def residual(self, ctx: Context) -> torch.Tensor:
+        """``g = n . (zmp - a) + margin`` per time sample and polygon edge, ``(*batch, T * k)``."""
         z = ctx.zmp(self.plane_height)
         g = z @ self.normals.to(z).T - self.offsets.to(z) + self.margin
         return g.reshape(g.shape[:-2] + (-1,))
@@ -79,5 +80,6 @@ class WrenchLimit(Term):
         self.bounds = BoxBounds(lo, up)
 
     def residual(self, ctx: Context) -> torch.Tensor:
+        """``[F - upper, lower - F]`` on the finite bounds per time sample, ``(*batch, T * k)``."""
         g = self.bounds.residual(ctx.wrench)
         return g.reshape(g.shape[:-2] + (-1,))

@@ -73,17 +73,21 @@ class Context:
     # ---- shapes ---------------------------------------------------------------------------------------
     @property
     def batch_shape(self) -> torch.Size:
+        """The leading batch dims of the samples (``q.shape[:-2]``)."""
         return self.q.shape[:-2]
 
     @property
     def T(self) -> int:
+        """The number of time samples (``q.shape[-2]``)."""
         return self.q.shape[-2]
 
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of the samples."""
         return self.q.dtype
 
     def require(self, *names: str, who: str = "term"):
+        """Raise a ValueError naming ``who`` unless every sample array in ``names`` (e.g. ``"qd"``) was given."""
         for n in names:
             if getattr(self, n) is None:
                 raise ValueError(f"{who}: needs {n}; pass it to Context(model, q, qd, qdd, ..., {n}=...)")
@@ -178,10 +182,12 @@ class Cost(Term):
     is_constraint = False
 
     def violation(self, ctx: Context) -> torch.Tensor:
+        """Zeros ``(*batch,)``: a cost is never violated."""
         r = self.residual(ctx)
         return r.new_zeros(r.shape[:-1])
 
     def penalty(self, ctx: Context) -> torch.Tensor:
+        """The cost's value ``sum residual^2`` ``(*batch,)``."""
         return self.residual(ctx).square().sum(-1)
 
 

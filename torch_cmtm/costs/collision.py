@@ -82,6 +82,7 @@ class ObstacleDistance(Term):
         return torch.stack(cols, -1)
 
     def residual(self, ctx: Context) -> torch.Tensor:
+        """``margin - d`` for every (time, sphere, obstacle), ``(*batch, T * P * O)``."""
         g = self.margin - self.distances(ctx)
         return g.reshape(g.shape[:-3] + (-1,))
 
@@ -133,5 +134,6 @@ class SelfCollision(Term):
         return safe_norm(c.index_select(-2, i) - c.index_select(-2, j)) - r[i] - r[j]
 
     def residual(self, ctx: Context) -> torch.Tensor:
+        """``min_distance - (|c_i - c_j| - r_i - r_j)`` for every time and checked pair, ``(*batch, T * n_pairs)``."""
         g = self.min_distance - self.distances(ctx)
         return g.reshape(g.shape[:-2] + (-1,))

@@ -55,6 +55,7 @@ class Sphere(Obstacle):
         self.radius = _radius(radius, "Sphere: radius")
 
     def signed_distance(self, c):
+        """``|c - center| - radius`` ``(...)`` for points ``c (..., 3)``."""
         return safe_norm(c - self._t(self.center, c)) - self.radius
 
     def __repr__(self):
@@ -71,9 +72,11 @@ class Capsule(Obstacle):
 
     @property
     def length(self) -> float:
+        """The length ``|p1 - p0|`` of the capsule's segment."""
         return float(np.linalg.norm(self.p1 - self.p0))
 
     def signed_distance(self, c):
+        """Distance from points ``c (..., 3)`` to the segment minus ``radius``, ``(...)``."""
         p0, d = self._t(self.p0, c), self._t(self.p1 - self.p0, c)
         L2 = float(d @ d)
         if L2 == 0.0:
@@ -99,6 +102,7 @@ class Box(Obstacle):
             raise ValueError("Box: R must be a 3x3 rotation matrix")
 
     def signed_distance(self, c):
+        """Signed distance ``(...)`` of points ``c (..., 3)`` to the box (exact outside and inside)."""
         x = (c - self._t(self.center, c)) @ self._t(self.R, c)  # R^T (c - center), row vectors
         q = x.abs() - self._t(self.half_extents, c)
         return safe_norm(torch.relu(q)) + q.amax(-1).clamp(max=0.0)
@@ -159,6 +163,8 @@ class Mesh(Obstacle):
         return out
 
     def signed_distance(self, c):
+        """Signed (or, with ``signed=False``, unsigned) distance ``(...)`` of points ``c (..., 3)`` to the
+        mesh by python-fcl, differentiable in ``c``."""
         from .fcl_distance import fcl_signed_distance
         return fcl_signed_distance(c, c.new_zeros(c.shape[:-1]), [self])[..., 0]
 

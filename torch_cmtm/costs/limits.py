@@ -65,6 +65,7 @@ class BoxBounds:
         self.lower = torch.as_tensor(lo[np.isfinite(lo)])
 
     def residual(self, x: torch.Tensor) -> torch.Tensor:
+        """``[x - upper, lower - x]`` on the finite bounds, ``(..., k)``."""
         gu = x.index_select(-1, self.up_index.to(x.device)) - self.upper.to(x)
         gl = self.lower.to(x) - x.index_select(-1, self.lo_index.to(x.device))
         return torch.cat((gu, gl), -1)
@@ -92,6 +93,7 @@ class _SymmetricLimit(Term):
         raise NotImplementedError
 
     def residual(self, ctx: Context) -> torch.Tensor:
+        """``|x_i| - limit_i`` on the limited coordinates per time sample, ``(*batch, T * k)``."""
         x = self._values(ctx)
         idx = self.index.to(x.device)
         return _flat(x.index_select(-1, idx).abs() - self.limit.to(x))
@@ -140,4 +142,5 @@ class JointPositionLimit(Term):
         self.bounds = BoxBounds(lo, up)
 
     def residual(self, ctx: Context) -> torch.Tensor:
+        """``[q - upper, lower - q]`` on the finite bounds per time sample, ``(*batch, T * k)``."""
         return _flat(self.bounds.residual(ctx.q))

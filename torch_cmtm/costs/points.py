@@ -43,6 +43,7 @@ class ViaPoint(Term):
         self.tol = float(tol)
 
     def residual(self, ctx: Context) -> torch.Tensor:
+        """``|p(t_i) - target| - tol``, ``(*batch, 1)``."""
         T = ctx.T
         if not -T <= self.time_index < T:
             raise ValueError(f"{self.who}: time_index {self.time_index} out of range for T = {T} samples")

@@ -23,6 +23,7 @@ class Smoothness(Cost):
         self.order, self.weight = int(order), float(weight)
 
     def residual(self, ctx: Context):
+        """``sqrt(weight / (T n)) x`` flattened over time and joints, ``(*batch, T * n)``."""
         attr = "qdd" if self.order == 2 else "qddd"
         ctx.require(attr, who=self.who)
         x = getattr(ctx, attr)

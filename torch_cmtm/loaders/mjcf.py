@@ -24,7 +24,7 @@ How a MuJoCo body becomes links and joints (Eq. 22's ``A(p0, R0) exp(K q)`` per 
   named as the site, or ``"site:<name>"`` when a body has the same name. Unnamed bodies are called
   ``"body<id>"``, unnamed joints ``"joint<id>"``.
 
-Coordinates follow DESIGN.md, so a MuJoCo state must be converted (:class:`MujocoStateMap`): ball qpos is
+Coordinates follow the conventions page (docs/conventions.md), so a MuJoCo state must be converted (:class:`MujocoStateMap`): ball qpos is
 a quaternion (w, x, y, z), ours a rotation vector (qvel = local angular velocity in both); hinge/slide
 ``q = qpos - qpos0`` (``qpos0`` is the joint's ``ref``); free qpos ``[p, quat]`` vs ours
 ``[p, rotation vector]``, qvel ``[R v_body, w_body]`` vs ``[v_body, w_body]``, qacc
@@ -214,7 +214,7 @@ class MujocoStateMap:
 
     Joints are matched by name (the names :func:`load_mjcf` gives). All methods are batched over
     leading dimensions, accept numpy arrays or tensors and return tensors in the model's dtype.
-    Conventions (module docstring, DESIGN.md): ball quaternion (w, x, y, z) <-> rotation vector;
+    Conventions (module docstring, docs/conventions.md): ball quaternion (w, x, y, z) <-> rotation vector;
     hinge/slide ``q = qpos - qpos0``; free ``qvel = [R v, w]``, ``qacc = [R (dv + w x v), dw]``,
     ``qfrc = [R f, n]`` with ``(v, w)``, ``(f, n)`` the body-frame twist and wrench.
     """
