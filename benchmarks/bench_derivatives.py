@@ -10,21 +10,16 @@ Run: python benchmarks/bench_derivatives.py   (about a minute; one thread unless
 """
 from __future__ import annotations
 
-import os
 import sys
 import time
 
 import numpy as np
 import torch
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(HERE))
-sys.path.insert(0, os.path.join(os.path.dirname(HERE), "tests"))
+import torch_cmtm as tc
+from torch_cmtm import _cpp_derivatives as cd, backend
 
-import torch_cmtm as tc  # noqa: E402
-from torch_cmtm import _cpp_derivatives as cd, backend  # noqa: E402
-
-import oracles  # noqa: E402
+from common import oracles
 
 B = 512
 

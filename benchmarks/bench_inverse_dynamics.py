@@ -10,15 +10,12 @@ compared first (max |difference| relative to the torque scale), so the timed cod
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402
-import torch_cmtm as tc  # noqa: E402
+import common
+import torch_cmtm as tc
 
 
 def main(argv=None):

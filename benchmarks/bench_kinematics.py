@@ -5,17 +5,10 @@ Run: python benchmarks/bench_kinematics.py   (a few seconds)
 """
 from __future__ import annotations
 
-import os
-import sys
-
 import torch
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(HERE))
-sys.path.insert(0, HERE)
-
-import torch_cmtm as tc  # noqa: E402
-from common import best_of, erd_path, random_states  # noqa: E402
+import torch_cmtm as tc
+from common import best_of, erd_path, random_states
 
 
 def main(batch: int = 1000):

@@ -7,21 +7,16 @@ Run: python benchmarks/bench_scaling.py   (under a minute)
 """
 from __future__ import annotations
 
-import os
 import sys
 import time
 
 import numpy as np
 import torch
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(HERE))
+import torch_cmtm as tc
+from torch_cmtm import _cpp_derivatives as cd
 
-import torch_cmtm as tc  # noqa: E402
-from torch_cmtm import _cpp_derivatives as cd  # noqa: E402
-
-sys.path.insert(0, HERE)
-from bench_derivatives import best  # noqa: E402
+from bench_derivatives import best
 
 SIZES = (8, 16, 32, 64, 128)
 

@@ -1,10 +1,12 @@
 """Shared helpers of the benchmarks: best-of-N timing, random states, Pinocchio models and state mapping.
 
-Run the scripts from the repository root (``python benchmarks/bench_inverse_dynamics.py``); they put the
-checkout on ``sys.path`` themselves.
+Run the scripts from the repository root (``python benchmarks/bench_inverse_dynamics.py``) with torch_cmtm
+installed (``pip install --no-build-isolation -e .``, or ``PYTHONPATH=<checkout>`` in development); the
+script's own folder is on ``sys.path`` as for any script, so ``import common`` works.
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 import sys
 import time
@@ -13,12 +15,26 @@ from typing import Callable, Tuple
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import torch_cmtm as tc  # noqa: E402
+import torch_cmtm as tc
 
-# the oracle helpers of the test suite (robot paths, Pinocchio state mapping by joint name) serve here too
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
-from oracles import ROBOTS, erd_path, load_pair, random_state, to_pin, v_perm  # noqa: E402,F401
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _load_oracles():
+    """The oracle helpers of the test suite (``tests/oracles.py``: robot paths, Pinocchio state mapping by
+    joint name), imported from their file (the tests folder is not a package)."""
+    if "oracles" in sys.modules:
+        return sys.modules["oracles"]
+    spec = importlib.util.spec_from_file_location("oracles", os.path.join(ROOT, "tests", "oracles.py"))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["oracles"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+oracles = _load_oracles()
+ROBOTS, erd_path, load_pair, random_state = oracles.ROBOTS, oracles.erd_path, oracles.load_pair, oracles.random_state
+to_pin, v_perm = oracles.to_pin, oracles.v_perm
 
 
 def best_of(fn: Callable[[], object], repeat: int = 5, number: int = 1) -> float:

@@ -48,14 +48,12 @@ import time
 import numpy as np
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
+import torch_cmtm as tc
+from torch_cmtm import so3
+from torch_cmtm.optim import augmented_lagrangian, penalty_method
+from torch_cmtm.trajectory import BSpline
 
-import torch_cmtm as tc  # noqa: E402
-from torch_cmtm import so3  # noqa: E402
-from torch_cmtm.optim import augmented_lagrangian, penalty_method  # noqa: E402
-from torch_cmtm.trajectory import BSpline  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 MJCF_PATH = os.path.join(ROOT, "models", "spherical_arm.xml")
 SHAPE_PATH = os.path.join(ROOT, "examples", "data", "spherical_arm_shape.pt")
@@ -549,8 +547,16 @@ def main(argv=None):
     ap.add_argument("--no-mujoco", action="store_true")
     ap.add_argument("--no-progress", action="store_true", help="do not print the outer iterations")
     ap.add_argument("--strict", action="store_true", help="exit 1 if a constraint is not met")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch intra-op threads for the run (torch.set_num_threads, process-wide; default 1, "
+                         "as the timings in README.md)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)
+    if args.threads < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
+    if torch.get_num_threads() != args.threads:
+        print(f"torch.set_num_threads({args.threads}): the process-wide torch thread count, was "
+              f"{torch.get_num_threads()} (--threads to change)")
+        torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     verbose = not args.no_progress
     if args.quick and args.init_shape is None:

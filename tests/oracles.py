@@ -2,22 +2,28 @@
 from __future__ import annotations
 
 import os
+import site
 
 import numpy as np
+import pinocchio as pin
 import torch
 
 import torch_cmtm as tc
 
 
 def erd_path(rel: str) -> str:
-    import pinocchio  # noqa: F401  (cmeel prefix lives beside it)
-    import site
+    """Path of ``rel`` in example-robot-data's ``robots`` folder (the cmeel prefix beside Pinocchio).
 
+    Raises FileNotFoundError when example-robot-data is not installed: it is a test requirement
+    (requirements-test.txt), never skipped.
+    """
     for sp in site.getsitepackages() + [site.getusersitepackages()]:
         p = os.path.join(sp, "cmeel.prefix", "share", "example-robot-data", "robots", rel)
         if os.path.exists(p):
             return p
-    raise FileNotFoundError(rel)
+    raise FileNotFoundError(f"example-robot-data file {rel!r} not found under cmeel.prefix/share/example-robot-data/"
+                            "robots in site-packages: install the test requirements (pip install -r "
+                            "requirements-test.txt)")
 
 
 ROBOTS = {
@@ -29,8 +35,6 @@ ROBOTS = {
 
 def load_pair(name: str):
     """(torch_cmtm model, pinocchio model) for one of ROBOTS."""
-    import pinocchio as pin
-
     rel, fb = ROBOTS[name]
     path = erd_path(rel)
     m = tc.load_urdf(path, floating_base=fb)
@@ -40,8 +44,6 @@ def load_pair(name: str):
 
 def to_pin(model: "tc.Model", pm, q, qd=None, qdd=None):
     """Map our (q, qd, qdd) (numpy, 1 state) to Pinocchio's by joint name (quaternions for free joints)."""
-    import pinocchio as pin
-
     qp = pin.neutral(pm)
     vp = np.zeros(pm.nv)
     ap = np.zeros(pm.nv)
@@ -114,8 +116,6 @@ def _rand_rotvec(rng, n):
 def pin_com_with_universe(pm, pd, qp, vp=None, ap=None):
     """Pinocchio CoM (position, velocity, acceleration) including the mass merged into the universe
     (``pm.inertias[0]``, e.g. a fixed base's root link), which ``pin.centerOfMass`` leaves out."""
-    import pinocchio as pin
-
     vp = np.zeros(pm.nv) if vp is None else vp
     ap = np.zeros(pm.nv) if ap is None else ap
     pin.centerOfMass(pm, pd, qp, vp, ap)
@@ -131,8 +131,6 @@ def pin_external_wrench(pm, pd):
     """F_ex in the world frame about the origin from a finished ``pin.rnea``: the wrench of every joint
     attached to the universe, mapped to the world (``liMi.act(f)``), plus the universe's own inertial
     force under gravity (the mass merged into it). Independent of our recursion."""
-    import pinocchio as pin
-
     F = np.zeros(6)
     for j in range(1, pm.njoints):
         if pm.parents[j] == 0:

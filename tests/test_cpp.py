@@ -17,7 +17,8 @@ from torch_cmtm import _cpp
 from torch_cmtm.algorithms import dynamics as dyn
 from torch_cmtm.algorithms import kinematics as kin
 
-from oracles import load_pair, to_pin
+from oracles import ROBOTS, erd_path, load_pair, to_pin
+from oracles import random_state as random_state_np
 
 torch.set_num_threads(1)
 
@@ -40,19 +41,23 @@ def test_portable_and_avx2_builds_agree():
         pytest.skip("the AVX2 build is not used on this CPU")
     import subprocess
     import sys
-    code = ("import torch, sys; sys.path.insert(0, 'tests'); import torch_cmtm as tc; "
-            "from torch_cmtm import _cpp; from oracles import load_pair, random_state; "
-            "m, _ = load_pair('talos'); q, qd, qdd = (torch.tensor(x) for x in random_state(m, 8, seed=1)); "
+    # the same Talos states in both processes (saved by this one), results saved by the children
+    m, _ = load_pair("talos")
+    states = tuple(torch.tensor(x) for x in random_state_np(m, 8, seed=1))
+    code = ("import sys, torch, torch_cmtm as tc; from torch_cmtm import _cpp; "
+            "m = tc.load_urdf(sys.argv[2], floating_base=True); q, qd, qdd = torch.load(sys.argv[3]); "
             "torch.save((_cpp.variant(), tc.inverse_dynamics(m, q, qd, qdd), "
             "tc.inverse_dynamics_jacobians(m, q, qd, qdd)[0]), sys.argv[1])")
     import tempfile
     with tempfile.TemporaryDirectory() as d:
+        inputs = os.path.join(d, "states.pt")
+        torch.save(states, inputs)
         outs = []
         for cap in ("", "default"):
             env = dict(os.environ, ATEN_CPU_CAPABILITY=cap) if cap else dict(os.environ)
             path = os.path.join(d, f"out{cap}.pt")
-            subprocess.run([sys.executable, "-c", code, path], check=True, env=env,
-                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            subprocess.run([sys.executable, "-c", code, path, erd_path(ROBOTS["talos"][0]), inputs], check=True,
+                           env=env, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
             outs.append(torch.load(path))
     assert [o[0] for o in outs] == ["avx2", "portable"]
     for a, b in zip(outs[0][1:], outs[1][1:]):

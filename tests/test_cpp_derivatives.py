@@ -2,6 +2,7 @@
 (torch_cmtm.algorithms.derivatives, itself checked against Pinocchio's computeRNEADerivatives), on Panda,
 Talos (floating base), G1 and a spherical/prismatic ModelBuilder model; float64 to 1e-12, float32 ~1e-4."""
 import numpy as np
+import pinocchio as pin
 import pytest
 import torch
 
@@ -182,7 +183,6 @@ def test_jacobians_are_the_vjps():
 
 def test_pinocchio_rnea_derivatives():
     """Direct oracle: C++ dtau/d(q, v, a) equal Pinocchio's computeRNEADerivatives (Talos, floating base)."""
-    pin = pytest.importorskip("pinocchio")
     m, pm = oracles.load_pair("talos")
     pdata = pm.createData()
     q, qd, qdd = (torch.tensor(x) for x in oracles.random_state(m, 2, seed=5))

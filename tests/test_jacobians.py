@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 import torch
 
@@ -13,8 +14,6 @@ from torch_cmtm.algorithms.kinematics import body_states
 from torch_cmtm.validation import gravity_acc
 
 from oracles import ROBOTS, load_pair, random_state, to_pin, v_perm
-
-pin = pytest.importorskip("pinocchio")
 
 N_STATES = 6
 

@@ -7,9 +7,10 @@ scale (1e-12 for poses).
 from __future__ import annotations
 
 import os
-import sys
 
+import mujoco
 import numpy as np
+import pinocchio as pin
 import pytest
 import torch
 
@@ -17,9 +18,7 @@ import torch_cmtm as tc
 from torch_cmtm.loaders.mjcf import MujocoStateMap, load_mjcf
 from torch_cmtm.model import ModelError
 
-mujoco = pytest.importorskip("mujoco")
-sys.path.insert(0, os.path.dirname(__file__))
-from mjcf_gen import random_mjcf_tree  # noqa: E402
+from mjcf_gen import random_mjcf_tree
 
 torch.set_num_threads(1)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -224,7 +223,6 @@ def test_spherical_arm_vs_mujoco():
 
 
 def test_spherical_arm_vs_pinocchio():
-    pin = pytest.importorskip("pinocchio")
     model = load_mjcf(ARM)
     pm = pin.buildModelFromMJCF(ARM)
     pd = pm.createData()

@@ -7,13 +7,12 @@ states compared). Joints are mapped by name (tests/oracles.py).
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 import torch
 
 import torch_cmtm as tc
 import oracles as O
-
-pin = pytest.importorskip("pinocchio")
 
 ROBOTS = ["panda", "talos", "g1"]
 SEEDS = {"panda": 101, "talos": 202, "g1": 303}  # fixed (str hashes vary between runs)

@@ -3,8 +3,10 @@ exponentials, SciPy, Pinocchio), float64, including the identities docs/conventi
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 import torch
+from scipy.spatial.transform import Rotation as Rot
 
 import torch_cmtm as tc
 from torch_cmtm import so3, spatial as sp
@@ -178,7 +180,6 @@ def test_structured_transforms_equal_dense():
 
 
 def test_inertia_matrix_vs_pinocchio():
-    pin = pytest.importorskip("pinocchio")
     m, c, Ic = 1.7, rn(3), rn(3, 3)
     Ic = Ic @ Ic.T
     ref = pin.Inertia(m, c.numpy(), Ic.numpy()).matrix()
@@ -200,7 +201,6 @@ def _in_ball(r):
 
 
 def test_exp_log_round_trip_and_scipy():
-    Rot = pytest.importorskip("scipy.spatial.transform").Rotation
     r = _rotvecs()
     R = so3.exp(r)
     close(R, torch.as_tensor(Rot.from_rotvec(r.numpy()).as_matrix()), 1e-14, "exp vs scipy")
@@ -256,7 +256,6 @@ def test_local_angular_velocity_is_right_jacobian_times_rate():
 
 
 def test_quaternion_round_trips_and_scipy():
-    Rot = pytest.importorskip("scipy.spatial.transform").Rotation
     r = _rotvecs()
     qt = so3.rotvec_to_quat(r)
     sc = Rot.from_rotvec(r.numpy()).as_quat()  # x y z w

@@ -9,20 +9,18 @@ The full solve from random starts is the README command (``python examples/spher
 example's own final stage (``--quick``) and asserts every constraint on the saved output, recomputed
 independently (torch_cmtm and MuJoCo inverse dynamics, MuJoCo kinematics, distances from scratch)."""
 import os
-import sys
 
+import mujoco
 import numpy as np
 import pytest
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "examples"))
-import spherical_arm as sa  # noqa: E402
+import torch_cmtm as tc
+from torch_cmtm import so3
 
-import torch_cmtm as tc  # noqa: E402
-from torch_cmtm import so3  # noqa: E402
+from example_modules import load_example
 
-mujoco = pytest.importorskip("mujoco")
+sa = load_example("spherical_arm")
 torch.set_num_threads(1)
 D = torch.float64
 

@@ -3,13 +3,12 @@ re-rooting; clear errors for descriptions we cannot represent."""
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 import torch
 
 import torch_cmtm as tc
 import oracles as O
-
-pin = pytest.importorskip("pinocchio")
 
 RTOL = 1e-10
 
