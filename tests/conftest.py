@@ -38,3 +38,18 @@ def gen(request) -> torch.Generator:
 def rng(request) -> np.random.Generator:
     """A numpy generator seeded from the test's node id."""
     return np.random.default_rng(_seed(request))
+
+
+def pytest_addoption(parser):
+    parser.addoption("--oracle-errors", action="store_true",
+                     help="print the worst relative error measured per oracle comparison (tests/oracles.py)")
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if not config.getoption("--oracle-errors"):
+        return
+    import oracles
+
+    terminalreporter.section("worst relative errors per oracle comparison")
+    for k, v in sorted(oracles.MEASURED.items()):
+        terminalreporter.write_line(f"{v:10.2e}  {k}")

@@ -10,6 +10,42 @@ import torch
 
 import torch_cmtm as tc
 
+# worst relative error seen per comparison label (see assert_rel); ``pytest --oracle-errors`` prints them,
+# which is how the tolerances of the oracle tests were chosen (about 100x above the measured worst)
+MEASURED: dict = {}
+
+
+def _np(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().double().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def rel_error(ours, ref, floor: float = 0.0) -> float:
+    """``max |ours - ref| / max(max |ref|, floor)``: the error relative to the quantity's scale over all
+    the states compared (``floor`` keeps near-zero quantities from dividing by ~0)."""
+    a, b = _np(ours), _np(ref)
+    assert a.shape == b.shape, f"shape {a.shape} vs {b.shape}"
+    if b.size == 0:
+        return 0.0
+    scale = max(float(np.abs(b).max()), floor, 1e-300)
+    return float(np.abs(a - b).max()) / scale
+
+
+def record(what: str, err: float) -> float:
+    """Remember the worst ``err`` seen for the comparison ``what`` (printed by ``--oracle-errors``)."""
+    key = what.split(": ")[0]
+    MEASURED[key] = max(MEASURED.get(key, 0.0), err)
+    return err
+
+
+def assert_rel(ours, ref, rtol: float, what: str, floor: float = 1e-12) -> None:
+    """``max |ours - ref| <= rtol * max(max |ref|, floor)``, recorded under the label ``what``."""
+    a, b = _np(ours), _np(ref)
+    assert a.shape == b.shape, f"{what}: shape {a.shape} vs {b.shape}"
+    err = record(what, rel_error(a, b, floor))
+    assert err <= rtol, f"{what}: relative error {err:.3e} > {rtol:.1e} (scale {np.abs(b).max() if b.size else 0:.3e})"
+
 
 def erd_path(rel: str) -> str:
     """Path of ``rel`` in example-robot-data's ``robots`` folder (the cmeel prefix beside Pinocchio).

@@ -9,8 +9,8 @@ from torch.func import grad, jacrev, vmap
 from torch_cmtm import _compat
 
 
-def test_is_functorch_wrapped():
-    x = torch.randn(3, 2, dtype=torch.float64)
+def test_is_functorch_wrapped(gen):
+    x = torch.randn(3, 2, generator=gen, dtype=torch.float64)
     assert _compat.is_functorch_wrapped(x) is False
     assert _compat.is_functorch_wrapped(x.clone().requires_grad_()) is False
     seen = []

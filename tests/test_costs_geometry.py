@@ -137,11 +137,11 @@ def test_fcl_gradcheck_primitives_and_mesh():
     assert torch.autograd.gradcheck(lambda x: fcl_signed_distance(x, r, obs), (c,), eps=1e-6, atol=1e-7)
 
 
-def test_fcl_gradient_equals_closed_form_gradient():
+def test_fcl_gradient_equals_closed_form_gradient(gen):
     c, r = _cloud(200, seed=4)
     c1 = c.clone().requires_grad_(True)
     c2 = c.clone().requires_grad_(True)
-    w = torch.randn(200, 3, dtype=D)
+    w = torch.randn(200, 3, generator=gen, dtype=D)
     (fcl_signed_distance(c1, r, PRIMS) * w).sum().backward()
     (torch.stack([o.signed_distance(c2) - r for o in PRIMS], -1) * w).sum().backward()
     assert (c1.grad - c2.grad).abs().max() < 1e-9

@@ -203,10 +203,10 @@ def test_context_fk_and_points_agree():
     assert torch.equal(ctx.point("tip"), p[..., m.link("tip"), :])
 
 
-def test_smoothness_value():
+def test_smoothness_value(gen):
     m = arm()
     q, qd, qdd = states(m, (2, 4))
-    qddd = torch.randn_like(qdd)
+    qddd = torch.randn(qdd.shape, generator=gen, dtype=D)
     ctx = Context(m, q, qd, qdd, qddd=qddd)
     assert torch.allclose(Smoothness(2, 0.5).penalty(ctx), 0.5 * qdd.square().mean((-2, -1)))
     assert torch.allclose(Smoothness(3).penalty(ctx), qddd.square().mean((-2, -1)))

@@ -210,13 +210,13 @@ def test_non_unit_revolute_axis():
         assert_close(x, y, 1e-12, f"states[{i}]")
 
 
-def test_base_acc_forms():
+def test_base_acc_forms(gen):
     """(6,), an expanded (..., 6) view (gravity), and a per-sample (..., 6) base acceleration."""
     m = get_model("talos")
     q, qd, qdd, _ = random_state(m, (2, 3), torch.float64, seed=6)
     g = torch.tensor([0.0, 0.0, 9.81, 0.0, 0.0, 0.0], dtype=torch.float64)
-    per = torch.randn(2, 3, 6, dtype=torch.float64)
-    row = torch.randn(3, 6, dtype=torch.float64)  # broadcasts over the leading batch dim
+    per = torch.randn(2, 3, 6, generator=gen, dtype=torch.float64)
+    row = torch.randn(3, 6, generator=gen, dtype=torch.float64)  # broadcasts over the leading batch dim
     for ba in (g, g.expand(2, 3, 6), per, row):
         want = ref_rnea(m, q, qd, qdd, ba.expand(2, 3, 6))
         assert_close(_cpp.rnea(m, q, qd, qdd, ba), want, 1e-12, "tau")
@@ -347,7 +347,7 @@ def test_model_cache_and_inertia_check():
         _cpp.flat_model(bad)
 
 
-def test_cpu_calls_take_the_cpp_path(monkeypatch):
+def test_cpu_calls_take_the_cpp_path(monkeypatch, gen):
     """Public functions on CPU tensors go through the C++ kernels (a broken build cannot hide behind the
     pure-torch fallback): make the torch recursion raise and call everything once."""
     if FORCED:
@@ -356,7 +356,7 @@ def test_cpu_calls_take_the_cpp_path(monkeypatch):
     from torch_cmtm.algorithms import kinematics
 
     m, _ = load_pair("talos")
-    q, qd, qdd = (torch.randn(4, m.nv, dtype=torch.float64) * 0.3 for _ in range(3))
+    q, qd, qdd = (torch.randn(4, m.nv, generator=gen, dtype=torch.float64) * 0.3 for _ in range(3))
     assert backend.uses_cpp(q)
 
     def boom(*a, **k):

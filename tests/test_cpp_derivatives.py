@@ -170,11 +170,11 @@ def test_fused_jacobians_match_reference(name, dtype):
         _close(dF, rF, TOL[dtype])
 
 
-def test_jacobians_are_the_vjps():
+def test_jacobians_are_the_vjps(gen):
     """The full Jacobians contracted with a cotangent equal the O(n) VJP (two independent C++ paths)."""
     m, bs, fr, qd = _states(_model("talos"), (4,), torch.float64, seed=3)
-    gt = torch.randn(4, m.nv, dtype=torch.float64)
-    gF = torch.randn(4, 6, dtype=torch.float64)
+    gt = torch.randn(4, m.nv, generator=gen, dtype=torch.float64)
+    gF = torch.randn(4, 6, generator=gen, dtype=torch.float64)
     dt, dF = cd.dynamics_jacobians(m, bs, fr, qd)
     want = torch.einsum("bi,btij->btj", gt, dt) + torch.einsum("bi,btij->btj", gF, dF)
     got = torch.stack(cd.dynamics_vjp(m, bs, fr, qd, gt, gF), 1)
@@ -200,27 +200,27 @@ def test_pinocchio_rnea_derivatives():
             _close(dt[i, k], torch.as_tensor(ref[np.ix_(P, P)]), 1e-10)
 
 
-def test_non_contiguous_inputs():
+def test_non_contiguous_inputs(gen):
     m, bs, fr, qd = _states(_model("g1"), (3, 4), torch.float64, seed=7)
     # transposed batch dims: the same states, non-contiguous views
     tbs = type(bs)(*(x.transpose(0, 1) for x in bs))
     tfj, tqd = fr.fj.transpose(0, 1), qd.transpose(0, 1)
     assert not tbs.R.is_contiguous() and not tqd.is_contiguous()
-    gt = torch.randn(m.nv, 4, 3, dtype=torch.float64).permute(1, 2, 0)
+    gt = torch.randn(m.nv, 4, 3, generator=gen, dtype=torch.float64).permute(1, 2, 0)
     tfr = dyn.Forces(None, tfj)
     for x, y in zip(cd.dynamics_vjp(m, tbs, tfr, tqd, gt, None), der.dynamics_vjp(m, tbs, tfr, tqd, gt, None)):
         _close(x, y, 1e-12)
     for x, y in zip(cd.dynamics_jacobians(m, tbs, tfr, tqd), der.dynamics_jacobians(m, tbs, tfr, tqd)):
         _close(x, y, 1e-12)
-    cot = [torch.randn(x.shape[::-1], dtype=torch.float64).permute(*range(x.dim() - 1, -1, -1))
+    cot = [torch.randn(x.shape[::-1], generator=gen, dtype=torch.float64).permute(*range(x.dim() - 1, -1, -1))
            for x in (tbs.R, tbs.p, tbs.v, tbs.a)]
     for x, y in zip(cd.fk_vjp(m, tbs, tqd, *cot), der.fk_vjp(m, tbs, tqd, *cot)):
         _close(x, y, 1e-12)
 
 
-def test_threads_give_same_result():
+def test_threads_give_same_result(gen):
     m, bs, fr, qd = _states(_model("panda"), (37,), torch.float64, seed=2)
-    gt = torch.randn(37, m.nv, dtype=torch.float64)
+    gt = torch.randn(37, m.nv, generator=gen, dtype=torch.float64)
     old = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
@@ -261,13 +261,13 @@ def test_bad_inputs_raise():
 
 @pytest.mark.parametrize("name", ["talos", "spherical"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_coordinate_grad_matches_reference(name, dtype):
+def test_coordinate_grad_matches_reference(name, dtype, gen):
     """The C++ tangent->coordinate cotangent map equals the torch one, small angles included."""
     from torch_cmtm import autograd as ag, backend
     m = _model(name).to(dtype)
     q = torch.tensor(oracles.random_state(m, 6, seed=5)[0], dtype=dtype)
     q[0] *= 1e-6  # the Taylor branch
-    g = torch.randn(6, m.nv, dtype=torch.float64).to(dtype)
+    g = torch.randn(6, m.nv, generator=gen, dtype=torch.float64).to(dtype)
     out = cd.coordinate_grad(m, q, g)
     old = backend.get_backend()
     try:

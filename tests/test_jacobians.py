@@ -13,13 +13,24 @@ from torch_cmtm.algorithms import dynamics as dyn
 from torch_cmtm.algorithms.kinematics import body_states
 from torch_cmtm.validation import gravity_acc
 
-from oracles import ROBOTS, load_pair, random_state, to_pin, v_perm
+from oracles import ROBOTS, load_pair, random_state, rel_error, record, to_pin, v_perm
 
 N_STATES = 6
 
+# Tolerances on max |ours - ref| / max(1, max |ref|), ~100x above the worst errors measured with
+# `pytest tests/test_jacobians.py --oracle-errors` (2-core Xeon, AVX2 build):
+TOL_RNEA_DERIV = 1e-12   # computeRNEADerivatives and rnea (ERD robots, random MJCF trees): 1.0e-14
+TOL_STATE_DERIV = 3e-13  # get{Velocity,Acceleration}Derivatives (LOCAL): 2.5e-15
+TOL_GEOM_JAC = 1e-13     # getFrameJacobian (LOCAL, LOCAL_WORLD_ALIGNED, offset points): 6.7e-16
+TOL_SAME = 1e-13         # one quantity by two of our routes (analytic vs twin, VJP vs full Jacobian, dense
+                         # paper matrices vs structured forms, jacrev/vmap, batched vs single): <= 8.4e-16
+TOL_FD = 3e-7            # central differences with eps 1e-6 (truncation and rounding): 2.3e-9
+TOL_FLOAT32 = 2e-5       # float32 vs float64 torque Jacobians: 2.0e-7
 
-def _rel(a, b):
-    return np.abs(np.asarray(a) - np.asarray(b)).max() / max(1.0, np.abs(np.asarray(b)).max())
+
+def _rel(a, b, what):
+    """``max |a - b| / max(1, max |b|)``, recorded under ``what`` (``pytest --oracle-errors``)."""
+    return record(what, rel_error(a, b, floor=1.0))
 
 
 @pytest.fixture(scope="module", params=list(ROBOTS))
@@ -32,9 +43,9 @@ def _assert_rnea_derivatives(m, pm, pd, P, ours, theirs):
     pin.computeRNEADerivatives(pm, pd, *theirs)
     Mp = np.triu(pd.M) + np.triu(pd.M, 1).T
     dq, dqd, dqdd = tc.inverse_dynamics_jacobians(m, *(torch.tensor(x) for x in ours))
-    assert _rel(dq, pd.dtau_dq[np.ix_(P, P)]) < 1e-9
-    assert _rel(dqd, pd.dtau_dv[np.ix_(P, P)]) < 1e-9
-    assert _rel(dqdd, Mp[np.ix_(P, P)]) < 1e-9
+    assert _rel(dq, pd.dtau_dq[np.ix_(P, P)], "dtau_dq vs computeRNEADerivatives") < TOL_RNEA_DERIV
+    assert _rel(dqd, pd.dtau_dv[np.ix_(P, P)], "dtau_dqd vs computeRNEADerivatives") < TOL_RNEA_DERIV
+    assert _rel(dqdd, Mp[np.ix_(P, P)], "dtau_dqdd vs computeRNEADerivatives (M)") < TOL_RNEA_DERIV
 
 
 def test_rnea_derivatives_match_pinocchio(robot):
@@ -49,7 +60,7 @@ def test_rnea_derivatives_match_pinocchio(robot):
     J = tc.inverse_dynamics_jacobians(m, torch.tensor(q), torch.tensor(qd), torch.tensor(qdd))
     J1 = tc.inverse_dynamics_jacobians(m, torch.tensor(q[-1]), torch.tensor(qd[-1]), torch.tensor(qdd[-1]))
     for a, b in zip(J, J1):
-        assert torch.allclose(a[-1], b, rtol=0, atol=1e-10 * max(1.0, float(b.abs().max())))
+        assert _rel(a[-1], b, "batched vs single-state Jacobians") < TOL_SAME
 
 
 def test_link_state_jacobians_match_pinocchio(robot):
@@ -76,11 +87,11 @@ def test_link_state_jacobians_match_pinocchio(robot):
             jid = pm.getJointId(jname)
             v_dq, v_dv = pin.getJointVelocityDerivatives(pm, pd, jid, pin.LOCAL)
             _, a_dq, a_dv, a_da = pin.getJointAccelerationDerivatives(pm, pd, jid, pin.LOCAL)
-            assert _rel(J[k, 0, 6:12], v_dq[:, P]) < 1e-9
-            assert _rel(J[k, 1, 6:12], v_dv[:, P]) < 1e-9
-            assert _rel(J[k, 0, 12:], a_dq[:, P]) < 1e-9
-            assert _rel(J[k, 1, 12:], a_dv[:, P]) < 1e-9
-            assert _rel(J[k, 2, 12:], a_da[:, P]) < 1e-9
+            assert _rel(J[k, 0, 6:12], v_dq[:, P], "link dv/dq vs getJointVelocityDerivatives") < TOL_STATE_DERIV
+            assert _rel(J[k, 1, 6:12], v_dv[:, P], "link dv/dqd vs getJointVelocityDerivatives") < TOL_STATE_DERIV
+            assert _rel(J[k, 0, 12:], a_dq[:, P], "link d(dv)/dq vs getJointAccelerationDerivatives") < TOL_STATE_DERIV
+            assert _rel(J[k, 1, 12:], a_dv[:, P], "link d(dv)/dqd vs getJointAccelerationDerivatives") < TOL_STATE_DERIV
+            assert _rel(J[k, 2, 12:], a_da[:, P], "link d(dv)/dqdd vs getJointAccelerationDerivatives") < TOL_STATE_DERIV
             checked += 1
         assert checked >= 5
 
@@ -98,7 +109,7 @@ def test_pose_jacobian_is_body_jacobian(robot):
         if not pm.existFrame(ln):
             continue
         Jf = pin.getFrameJacobian(pm, pd, pm.getFrameId(ln), pin.LOCAL)
-        assert _rel(J[k, 0, :6], Jf[:, P]) < 1e-9
+        assert _rel(J[k, 0, :6], Jf[:, P], "pose Jacobian vs getFrameJacobian(LOCAL)") < TOL_GEOM_JAC
 
 
 def test_dense_paper_matrices_equal_structured_forms():
@@ -120,11 +131,11 @@ def test_dense_paper_matrices_equal_structured_forms():
         cols = slice(0, m.q_start[par] + m.nqj[par])
         Jp = torch.cat([J[par, i, :, cols] for i in range(3)], -1)
         Jb = torch.cat([J[b, i, :, cols] for i in range(3)], -1)
-        assert torch.allclose(Xhat @ Jp, Jb, atol=1e-10)
+        assert _rel(Xhat @ Jp, Jb, "dense X^ (Eq. 25) vs structured recursion") < TOL_SAME
         G = torch.block_diag(m.K[b], m.K[b], m.K[b])
         Jbb = spatial.S_inv(bs.v[b], bs.a[b]) @ spatial.S(vj, aj) @ G
         Jbb_struct = torch.cat([J[b, i, :, s:s + n] for i in range(3)], -1)
-        assert torch.allclose(Jbb, Jbb_struct, atol=1e-10)
+        assert _rel(Jbb, Jbb_struct, "dense J_(b,b) (Eq. 27) vs structured") < TOL_SAME
 
 
 def _models_for_gradcheck():
@@ -163,10 +174,10 @@ def test_gradcheck_every_function(mname):
 
 
 @pytest.mark.parametrize("robot_name", ["talos", "panda"])
-def test_analytic_backward_equals_autograd_twin(robot_name):
+def test_analytic_backward_equals_autograd_twin(robot_name, gen):
     m, _ = load_pair(robot_name)
     q, qd, qdd = (torch.tensor(x) for x in random_state(m, 4, seed=6))
-    w = torch.randn(4, m.nv, dtype=torch.float64)
+    w = torch.randn(4, m.nv, generator=gen, dtype=torch.float64)
 
     def grads(mode):
         with tc.gradient_mode(mode):
@@ -179,7 +190,7 @@ def test_analytic_backward_equals_autograd_twin(robot_name):
 
     ga, gt = grads("analytic"), grads("autograd")
     for x, y in zip(ga, gt):
-        assert torch.allclose(x, y, rtol=0, atol=1e-10 * max(1.0, float(y.abs().max())))
+        assert _rel(x, y, f"analytic backward vs autograd twin [{robot_name}]") < TOL_SAME
 
 
 def _fd_jacobian(f, x, eps=1e-6):
@@ -204,8 +215,8 @@ def test_wrench_and_zmp_jacobians_central_differences(mname):
         (lambda x: tc.external_wrench(m, q, qd, x), lambda x: tc.zmp(m, q, qd, x, plane_height=h)),
     ]):
         x0 = (q, qd, qdd)[k]
-        assert torch.allclose(Jw[k], _fd_jacobian(fw, x0), atol=1e-6)
-        assert torch.allclose(Jz[k], _fd_jacobian(fz, x0), atol=1e-6)
+        assert _rel(Jw[k], _fd_jacobian(fw, x0), f"wrench Jacobian vs central differences [{mname}]") < TOL_FD
+        assert _rel(Jz[k], _fd_jacobian(fz, x0), f"ZMP Jacobian vs central differences [{mname}]") < TOL_FD
 
 
 def test_zmp_matrix_reduces_to_eq42_at_h0():
@@ -213,7 +224,7 @@ def test_zmp_matrix_reduces_to_eq42_at_h0():
     Z = der.zmp_matrix(F, 0.0)
     f3, f4, f5 = F[2], F[3], F[4]
     eq42 = torch.tensor([[0, 0, f5 / f3 ** 2, 0, -1 / f3, 0], [0, 0, -f4 / f3 ** 2, 1 / f3, 0, 0]], dtype=torch.float64)
-    assert torch.allclose(Z, eq42)
+    assert _rel(Z, eq42, "Z (h = 0) vs Eq. 42") < 1e-15
 
 
 def test_com_jacobians_central_differences():
@@ -224,20 +235,20 @@ def test_com_jacobians_central_differences():
         out = lambda a, b, c: tc.center_of_mass(m, a, b, c)[o]
         for k, x0 in enumerate((q, qd, qdd)):
             f = [lambda x: out(x, qd, qdd), lambda x: out(q, x, qdd), lambda x: out(q, qd, x)][k]
-            assert torch.allclose(C[o][..., k, :, :], _fd_jacobian(f, x0), atol=1e-6), (o, k)
+            assert _rel(C[o][..., k, :, :], _fd_jacobian(f, x0), "CoM Jacobians vs central differences") < TOL_FD, (o, k)
 
 
-def test_vjp_is_contraction_of_full_jacobian(robot):
+def test_vjp_is_contraction_of_full_jacobian(robot, gen):
     name, m, pm = robot
     q, qd, qdd = (torch.tensor(x[0]) for x in random_state(m, 1, seed=9))
     bs = body_states(m, q, qd, qdd, gravity_acc(m, None, q))
     fr = dyn.body_forces(m, bs)
     J, W = der.dynamics_jacobians(m, bs, fr, qd)
-    g, gw = torch.randn(m.nv, dtype=torch.float64), torch.randn(6, dtype=torch.float64)
+    g, gw = torch.randn(m.nv, generator=gen, dtype=torch.float64), torch.randn(6, generator=gen, dtype=torch.float64)
     v = der.dynamics_vjp(m, bs, fr, qd, g, gw)
     for i in range(3):
         ref = g @ J[i] + gw @ W[i]
-        assert torch.allclose(v[i], ref, atol=1e-10 * max(1.0, float(ref.abs().max())))
+        assert _rel(v[i], ref, "VJP vs contracted full Jacobian") < TOL_SAME
 
 
 def test_torch_func_jacrev_and_vmap():
@@ -247,14 +258,14 @@ def test_torch_func_jacrev_and_vmap():
     with tc.gradient_mode("autograd"):
         ref = torch.autograd.functional.jacobian(lambda a: tc.inverse_dynamics(m, a, qd[0], qdd[0]), q[0])
     jr = jacrev(lambda a: tc.inverse_dynamics(m, a, qd[0], qdd[0]))(q[0])
-    assert torch.allclose(jr, ref, atol=1e-10)
+    assert _rel(jr, ref, "jacrev vs autograd twin") < TOL_SAME
     vm = vmap(lambda a, b, c: tc.inverse_dynamics(m, a, b, c))(q, qd, qdd)
-    assert torch.allclose(vm, tc.inverse_dynamics(m, q, qd, qdd), atol=1e-12)
+    assert _rel(vm, tc.inverse_dynamics(m, q, qd, qdd), "vmap vs batched call") < TOL_SAME
     jz = vmap(jacrev(lambda a, b, c: tc.zmp(m, a, b, c)))(q, qd, qdd)
     for i in range(3):
         with tc.gradient_mode("autograd"):
             r = torch.autograd.functional.jacobian(lambda a: tc.zmp(m, a, qd[i], qdd[i]), q[i])
-        assert torch.allclose(jz[i], r, atol=1e-10)
+        assert _rel(jz[i], r, "vmap(jacrev(zmp)) vs autograd twin") < TOL_SAME
 
 
 def test_double_backward_raises_clearly():
@@ -277,7 +288,7 @@ def test_float32_jacobians_close_to_float64():
     J32 = tc.inverse_dynamics_jacobians(m, q.float(), qd.float(), qdd.float())
     for a, b in zip(J32, J64):
         assert a.dtype == torch.float32
-        assert float((a.double() - b).abs().max()) < 1e-4 * max(1.0, float(b.abs().max()))
+        assert _rel(a, b, "float32 vs float64 torque Jacobians") < TOL_FLOAT32
 
 
 def _to_pin_mjcf(m, pm, q, qd, qdd, mj):
@@ -323,7 +334,7 @@ def test_rnea_derivatives_random_mjcf_trees_vs_pinocchio(seed, floating, tmp_pat
         qp, vp, ap = _to_pin_mjcf(m, pm, q[i], qd[i], qdd[i], mj)
         tau_p = pin.rnea(pm, pd, qp, vp, ap)
         tau = tc.inverse_dynamics(m, torch.tensor(q[i]), torch.tensor(qd[i]), torch.tensor(qdd[i]))
-        assert _rel(tau, tau_p[P]) < 1e-10
+        assert _rel(tau, tau_p[P], "random MJCF tau vs pin.rnea") < TOL_RNEA_DERIV
         _assert_rnea_derivatives(m, pm, pd, P, (q[i], qd[i], qdd[i]), (qp, vp, ap))
 
 
@@ -342,7 +353,7 @@ def test_link_jacobian_matches_pinocchio(robot, frame, pin_frame):
         pin.updateFramePlacements(pm, pd)
         fid = pm.getFrameId(m.link_names[-1])
         Jp = pin.getFrameJacobian(pm, pd, fid, getattr(pin.ReferenceFrame, pin_frame))
-        assert _rel(J[i], Jp[:, P]) < 1e-10
+        assert _rel(J[i], Jp[:, P], "link_jacobian vs getFrameJacobian") < TOL_GEOM_JAC
         # a point offset on the link: add a frame there
         f = pm.frames[fid]
         pm2 = pin.Model(pm)
@@ -352,7 +363,7 @@ def test_link_jacobian_matches_pinocchio(robot, frame, pin_frame):
         pin.computeJointJacobians(pm2, pd2, qp)
         pin.updateFramePlacements(pm2, pd2)
         Jp2 = pin.getFrameJacobian(pm2, pd2, fid2, getattr(pin.ReferenceFrame, pin_frame))
-        assert _rel(Jo[i], Jp2[:, P]) < 1e-10
+        assert _rel(Jo[i], Jp2[:, P], "link_jacobian of an offset point vs getFrameJacobian") < TOL_GEOM_JAC
 
 
 def test_link_jacobian_matches_pytorch_kinematics_and_is_differentiable():
@@ -366,8 +377,8 @@ def test_link_jacobian_matches_pytorch_kinematics_and_is_differentiable():
     idx = [m.q_slice(n).start for n in names]
     Jpk = chain.jacobian(q[:, idx])
     J = tc.link_jacobian(m, q, "panda_link8")[..., idx]
-    # pytorch_kinematics parses URDF origins in float32 (its Jacobian differs from Pinocchio's by ~1e-8):
-    # this is a consistency check of conventions; the 1e-10 oracle is Pinocchio above
-    assert torch.allclose(J, Jpk, atol=1e-6)
+    # pytorch_kinematics parses URDF origins in float32 (measured: 2.0e-8 from ours): this is a consistency
+    # check of conventions; the float64 oracle is Pinocchio above
+    assert _rel(J, Jpk, "link_jacobian vs pytorch_kinematics") < 2e-6
     x = q[0].clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda a: tc.link_jacobian(m, a, "panda_link8"), (x,))

@@ -162,7 +162,7 @@ def test_kinematics_random_trees(seed, n, floating, jt):
             np.testing.assert_allclose(fk.R[k, li].numpy(), d.site_xmat[s].reshape(3, 3), atol=1e-12, rtol=0)
 
 
-def test_state_map_round_trip_and_float32():
+def test_state_map_round_trip_and_float32(gen):
     xml = random_mjcf_tree(101, 7, floating=True)
     model, mj = load_mjcf(xml), _mj(xml)
     sm = MujocoStateMap(model, mj)
@@ -176,7 +176,7 @@ def test_state_map_round_trip_and_float32():
     q2, qd2, qdd2 = sm.velocities(qpos, qvel, qacc)
     for a, b in ((q, q2), (qd, qd2), (qdd, qdd2)):
         torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
-    tau = torch.randn(5, model.nv, dtype=torch.float64)
+    tau = torch.randn(5, model.nv, generator=gen, dtype=torch.float64)
     torch.testing.assert_close(sm.tau(qpos, sm.qfrc(q, tau)), tau, atol=1e-12, rtol=0)
     # float32 model and inputs against MuJoCo (float64)
     m32 = load_mjcf(xml, dtype=torch.float32)

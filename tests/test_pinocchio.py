@@ -1,10 +1,12 @@
 """Core oracle tests: every public kinematics/dynamics function against Pinocchio on real robots.
 
 Panda (fixed base), Talos ``talos_reduced.urdf`` and G1 ``g1_29dof_rev_1_0.urdf`` (floating base), random
-states, float64, relative agreement 1e-10 (relative to the largest magnitude of the quantity over the
-states compared). Joints are mapped by name (tests/oracles.py).
+states, float64 to 3e-13 and float32 to 1e-4 relative to the largest magnitude of the quantity over the
+states compared (see RTOL64 for what was measured). Joints are mapped by name (tests/oracles.py).
 """
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import pinocchio as pin
@@ -17,18 +19,17 @@ import oracles as O
 ROBOTS = ["panda", "talos", "g1"]
 SEEDS = {"panda": 101, "talos": 202, "g1": 303}  # fixed (str hashes vary between runs)
 N_STATES = 20
-RTOL64 = 1e-10
+# Tolerances, relative to the largest magnitude of the quantity over the states compared, ~100x above the
+# worst errors measured with `pytest tests/test_pinocchio.py --oracle-errors` (2-core Xeon, AVX2 build and
+# pure-torch path): float64 2.4e-15 (the torch path's mass matrix; FK, tau, F_ex, CoM, joint forces
+# <= 1.3e-15), float32 9.2e-7 (torch path's mass matrix), a float32-rounded model in float64 5.5e-8.
+RTOL64 = 3e-13
 RTOL32 = 1e-4
+RTOL_ROUNDED_MODEL = 1e-5
+RTOL_BATCH = 1e-13  # batched vs one-by-one calls (relative to max(1, scale)); measured: see the test
 
 
-def assert_rel(ours, ref, rtol, what):
-    """max |ours - ref| <= rtol * max |ref| (the scale of the quantity), with a floor for zero data."""
-    ours = ours.detach().cpu().double().numpy() if isinstance(ours, torch.Tensor) else np.asarray(ours)
-    ref = np.asarray(ref, dtype=np.float64)
-    assert ours.shape == ref.shape, f"{what}: shape {ours.shape} vs {ref.shape}"
-    scale = max(float(np.abs(ref).max()), 1e-12) if ref.size else 1.0
-    err = float(np.abs(ours - ref).max()) if ref.size else 0.0
-    assert err <= rtol * scale, f"{what}: max error {err:.3e}, scale {scale:.3e}, rel {err / scale:.3e} > {rtol}"
+assert_rel = O.assert_rel  # max |ours - ref| <= rtol * max |ref| (the quantity's scale over the states)
 
 
 def pin_reference(m, pm, q, qd, qdd, gravity=None):
@@ -39,7 +40,10 @@ def pin_reference(m, pm, q, qd, qdd, gravity=None):
     pd = pm.createData()
     P = O.v_perm(m, pm)
     fids = [pm.getFrameId(n, pin.BODY) for n in m.link_names]
-    out = {k: [] for k in ("R", "p", "v", "w", "dv", "dw", "tau", "Fex", "com", "vcom", "acom", "M", "nle")}
+    out = {k: [] for k in ("R", "p", "v", "w", "dv", "dw", "tau", "Fex", "com", "vcom", "acom", "M", "nle",
+                           "f", "fj")}
+    # our bodies as Pinocchio joints (by name); a fixed base's root body is Pinocchio's universe (joint 0)
+    jids = [0 if n is None else pm.getJointId(n) for n in m.body_joint_names]
     for i in range(q.shape[0]):
         qp, vp, ap = O.to_pin(m, pm, q[i], qd[i], qdd[i])
         pin.forwardKinematics(pm, pd, qp, vp, ap)
@@ -56,7 +60,22 @@ def pin_reference(m, pm, q, qd, qdd, gravity=None):
             out[k].append(np.stack(x))
         tau = pin.rnea(pm, pd, qp, vp, ap)
         out["tau"].append(tau[P])
-        out["Fex"].append(O.pin_external_wrench(pm, pd))
+        Fex = O.pin_external_wrench(pm, pd)
+        out["Fex"].append(Fex)
+        # joint forces: after rnea, data.f[j] is the wrench joint j transmits to its body (local frame, about
+        # the joint origin); the inertial force of the body is I a_gf + v x* (I v) from rnea's own v, a_gf
+        # (a_gf includes the base acceleration -g). The universe of a fixed base: F_ex (world = its frame).
+        f, fj = [], []
+        for j in jids:
+            if j == 0:
+                f.append((pm.inertias[0] * pin.Motion(-pm.gravity.linear, np.zeros(3))).vector)
+                fj.append(Fex)
+                continue
+            Iv = pm.inertias[j] * pd.v[j]
+            f.append((pm.inertias[j] * pd.a_gf[j] + pd.v[j].cross(Iv)).vector)
+            fj.append(pd.f[j].vector.copy())
+        out["f"].append(np.stack(f))
+        out["fj"].append(np.stack(fj))
         c, vc, ac = O.pin_com_with_universe(pm, pd, qp, vp, ap)
         out["com"].append(c); out["vcom"].append(vc); out["acom"].append(ac)
         H = pin.crba(pm, pd, qp)
@@ -66,9 +85,8 @@ def pin_reference(m, pm, q, qd, qdd, gravity=None):
     return {k: np.stack(x) for k, x in out.items()}
 
 
-@pytest.fixture(scope="module", params=ROBOTS)
-def case(request):
-    name = request.param
+@functools.lru_cache(maxsize=None)
+def _case(name):
     m, pm = O.load_pair(name)
     q, qd, qdd = O.random_state(m, N_STATES, seed=SEEDS[name])
     ref = pin_reference(m, pm, q, qd, qdd)
@@ -76,22 +94,28 @@ def case(request):
     return dict(name=name, m=m, pm=pm, q=q, qd=qd, qdd=qdd, ref=ref, tq=T(q), tqd=T(qd), tqdd=T(qdd))
 
 
+@pytest.fixture(scope="module", params=ROBOTS)
+def case(request):
+    return _case(request.param)
+
+
 # ------------------------------------------------------------------------------------------------------
 def check_all(c, q, qd, qdd, rtol, model=None, gravity=None, ref=None):
     """Every public function on (q, qd, qdd) against the reference."""
     m = c["m"] if model is None else model
     ref = c["ref"] if ref is None else ref
+    tag = f"[{c['name']}, {str(q.dtype).split('.')[-1]}, {q.device.type}, backend {tc.get_backend()}]"
     fk = tc.forward_kinematics(m, q, qd, qdd)
     for k in ("R", "p", "v", "w", "dv", "dw"):
-        assert_rel(getattr(fk, k), ref[k], rtol, f"{c['name']} FK {k}")
-    assert_rel(tc.inverse_dynamics(m, q, qd, qdd, gravity=gravity), ref["tau"], rtol, f"{c['name']} tau")
-    assert_rel(tc.bias_forces(m, q, qd, gravity=gravity), ref["nle"], rtol, f"{c['name']} nle")
-    assert_rel(tc.mass_matrix(m, q), ref["M"], rtol, f"{c['name']} mass matrix")
+        assert_rel(getattr(fk, k), ref[k], rtol, f"FK {k} {tag}")
+    assert_rel(tc.inverse_dynamics(m, q, qd, qdd, gravity=gravity), ref["tau"], rtol, f"tau {tag}")
+    assert_rel(tc.bias_forces(m, q, qd, gravity=gravity), ref["nle"], rtol, f"nle {tag}")
+    assert_rel(tc.mass_matrix(m, q), ref["M"], rtol, f"mass matrix {tag}")
     com, vcom, acom = tc.center_of_mass(m, q, qd, qdd)
-    assert_rel(com, ref["com"], rtol, f"{c['name']} com")
-    assert_rel(vcom, ref["vcom"], rtol, f"{c['name']} vcom")
-    assert_rel(acom, ref["acom"], rtol, f"{c['name']} acom")
-    assert_rel(tc.external_wrench(m, q, qd, qdd, gravity=gravity), ref["Fex"], rtol, f"{c['name']} F_ex")
+    assert_rel(com, ref["com"], rtol, f"com {tag}")
+    assert_rel(vcom, ref["vcom"], rtol, f"vcom {tag}")
+    assert_rel(acom, ref["acom"], rtol, f"acom {tag}")
+    assert_rel(tc.external_wrench(m, q, qd, qdd, gravity=gravity), ref["Fex"], rtol, f"F_ex {tag}")
 
 
 def test_all_quantities_float64(case):
@@ -121,22 +145,45 @@ def test_link_frames_cover_pinocchio_bodies(case):
     assert pin_links == set(m.link_names)
 
 
-def test_floating_base_wrench_is_fex(case):
-    """For a floating base, tau[:6] is the base wrench in the base frame, and F_ex = A_base^-T tau[:6]."""
-    m = case["m"]
-    if not m.floating_base:
-        pytest.skip("fixed base")
-    ref = case["ref"]
-    # the oracle F_ex from Pinocchio's tau[:6] and the base pose, against the one from data.f[1]
-    fid = case["pm"].getFrameId(m.root_link, pin.BODY)
+@pytest.mark.parametrize("name", [r for r in ROBOTS if O.ROBOTS[r][1]])
+def test_floating_base_wrench_is_fex(name):
+    """For a floating base, tau[:6] is the base wrench in the base frame, and torch_cmtm's F_ex is that
+    wrench seen in the world about the origin, ``F_ex = A(p, R)^-T tau[:6] = [R f; R n + p x R f]``:
+    checked on torch_cmtm's own outputs (its tau, F_ex and base pose), and both against Pinocchio."""
+    c = _case(name)
+    m, ref = c["m"], c["ref"]
+    tau = tc.inverse_dynamics(m, c["tq"], c["tqd"], c["tqdd"])
+    F = tc.external_wrench(m, c["tq"], c["tqd"], c["tqdd"])
+    fk = tc.forward_kinematics(m, c["tq"])
+    li = m.link(m.root_link)
+    R, p = fk.R[:, li], fk.p[:, li]
+    f = (R @ tau[:, :3, None])[..., 0]
+    n = (R @ tau[:, 3:6, None])[..., 0] + torch.linalg.cross(p, f)
+    assert_rel(F, torch.cat((f, n), -1), RTOL64, f"F_ex = A^-T tau[:6] [{name}]")
+    assert_rel(tau[:, :6], ref["tau"][:, :6], RTOL64, f"base wrench vs pin.rnea [{name}]")
+    assert_rel(F, ref["Fex"], RTOL64, f"F_ex vs Pinocchio [{name}]")
+    # the oracle is consistent with itself: Pinocchio's base wrench moved by its own base pose
+    fid = c["pm"].getFrameId(m.root_link, pin.BODY)
+    pd = c["pm"].createData()
     for i in range(3):
-        pm, pd = case["pm"], case["pm"].createData()
-        qp, vp, ap = O.to_pin(m, pm, case["q"][i], case["qd"][i], case["qdd"][i])
-        pin.framesForwardKinematics(pm, pd, qp)
-        F = pd.oMf[fid].act(pin.Force(ref["tau"][i, :6])).vector
-        assert_rel(F, ref["Fex"][i], 1e-12, "oracle consistency")
-    assert_rel(tc.inverse_dynamics(m, case["tq"], case["tqd"], case["tqdd"])[..., :6], ref["tau"][:, :6], RTOL64,
-               "base wrench")
+        qp, _, _ = O.to_pin(m, c["pm"], c["q"][i])
+        pin.framesForwardKinematics(c["pm"], pd, qp)
+        assert_rel(pd.oMf[fid].act(pin.Force(ref["tau"][i, :6])).vector, ref["Fex"][i], RTOL64,
+                   f"oracle consistency [{name}]")
+
+
+def test_joint_forces(case):
+    """``joint_forces``: per-body inertial forces (Eq. 18) and joint constraint forces (Eq. 31), body frame,
+    against Pinocchio's rnea (``data.f`` after the backward pass; ``I a_gf + v x* I v`` from its forward
+    pass) on every body, the root included."""
+    m, ref = case["m"], case["ref"]
+    fr = tc.joint_forces(m, case["tq"], case["tqd"], case["tqdd"])
+    assert fr.f.shape == fr.fj.shape == (N_STATES, m.nb, 6)
+    assert_rel(fr.f, ref["f"], RTOL64, f"inertial forces f_b [{case['name']}]")
+    assert_rel(fr.fj, ref["fj"], RTOL64, f"joint forces f_b^p(b) [{case['name']}]")
+    # the torques are the joint forces projected on the joint axes (Eq. 36)
+    tau = torch.cat([fr.fj[:, b] @ m.K[b] for b in range(m.nb) if m.nqj[b]], -1)
+    assert_rel(tau, ref["tau"], RTOL64, f"K^T f_b^p(b) = tau [{case['name']}]")
 
 
 @pytest.mark.parametrize("h", [0.0, 0.37])
@@ -187,9 +234,9 @@ def test_batch_shapes_match_one_by_one(case):
         b2 = f(q.reshape(B, T, -1), qd.reshape(B, T, -1), qdd.reshape(B, T, -1))
         assert b1.shape == singles.shape, k
         assert b2.shape == (B, T) + singles.shape[1:], k
-        scale = float(singles.abs().max())
-        assert float((b1 - singles).abs().max()) <= 1e-13 * max(scale, 1.0), k
-        assert float((b2.reshape(singles.shape) - singles).abs().max()) <= 1e-13 * max(scale, 1.0), k
+        assert_rel(b1, singles, RTOL_BATCH, f"(B,) batch vs one by one {k} [{case['name']}]", floor=1.0)
+        assert_rel(b2.reshape(singles.shape), singles, RTOL_BATCH, f"(B, T) batch vs one by one {k} [{case['name']}]",
+                   floor=1.0)
     # an unbatched call has no batch dims
     assert tc.inverse_dynamics(m, q[0], qd[0], qdd[0]).shape == (m.nv,)
     assert tc.mass_matrix(m, q[0]).shape == (m.nv, m.nv)
@@ -225,7 +272,7 @@ def test_model_to_dtype(case):
     m64 = m32.to(dtype=torch.float64)
     tau = tc.inverse_dynamics(m64, case["tq"][:n], case["tqd"][:n], case["tqdd"][:n])
     assert tau.dtype == torch.float64
-    assert_rel(tau, ref["tau"], 1e-5, "float32-rounded model")
+    assert_rel(tau, ref["tau"], RTOL_ROUNDED_MODEL, "float32-rounded model")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

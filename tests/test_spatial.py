@@ -12,16 +12,15 @@ import torch_cmtm as tc
 from torch_cmtm import so3, spatial as sp
 
 DT = torch.float64
-GEN = torch.Generator().manual_seed(1234)
 
 
-def rn(*shape, scale=1.0):
-    return scale * torch.randn(*shape, generator=GEN, dtype=DT)
+def rn(gen, *shape, scale=1.0):
+    return scale * torch.randn(*shape, generator=gen, dtype=DT)
 
 
-def rand_R(*batch):
+def rand_R(gen, *batch):
     """Random rotations by an independent route (QR of a Gaussian matrix, det +1)."""
-    Q, Rr = torch.linalg.qr(rn(*batch, 3, 3))
+    Q, Rr = torch.linalg.qr(rn(gen, *batch, 3, 3))
     Q = Q * torch.sign(torch.diagonal(Rr, dim1=-2, dim2=-1))[..., None, :]
     return Q * torch.det(Q)[..., None, None]
 
@@ -48,11 +47,11 @@ E6 = torch.eye(6, dtype=DT)
 
 
 # ---- the identities of docs/conventions.md --------------------------------------------------------------
-def test_cmtm_is_second_order_jet_of_A():
+def test_cmtm_is_second_order_jet_of_A(gen):
     """X(A, v, dv) = [[A,0,0],[A_dot,A,0],[A_ddot/2,A_dot,A]] where A(t) = A0 Exp(t v + t^2/2 dv) is a
     curve with body twist v and twist rate dv at t = 0; A_dot, A_ddot by central differences."""
     B = 4
-    R0, p0, v, dv = rand_R(B), rn(B, 3), rn(B, 6), rn(B, 6)
+    R0, p0, v, dv = rand_R(gen, B), rn(gen, B, 3), rn(gen, B, 6), rn(gen, B, 6)
     h = 1e-4
 
     def A_at(t):
@@ -77,15 +76,15 @@ def test_cmtm_is_second_order_jet_of_A():
     close(A_ddot, A0 @ (sp.motion_cross(dv) + Vx @ Vx), 1e-5, "A_ddot = A([dv.] + [v.]^2)")
 
 
-def test_A_and_motion_cross_are_adjoints():
+def test_A_and_motion_cross_are_adjoints(gen):
     """A(p, R) is the adjoint of the 4x4 pose, and [v.] the adjoint of the twist (A(Exp xi) = exp([xi.]))."""
-    xi = rn(5, 6)
+    xi = rn(gen, 5, 6)
     R, p = se3_exp(xi)
     close(sp.A(p, R), torch.linalg.matrix_exp(sp.motion_cross(xi)), 1e-12, "A(Exp xi) = exp([xi .])")
     # A maps body twists to the parent: the world velocity of a point
-    R, p, v = rand_R(3), rn(3, 3), rn(3, 6)
+    R, p, v = rand_R(gen, 3), rn(gen, 3, 3), rn(gen, 3, 6)
     Vw = sp.A(p, R) @ v[..., None]
-    x_body = rn(3, 3)
+    x_body = rn(gen, 3, 3)
     # point velocity from the body twist vs from the world twist
     pt_world = p + (R @ x_body[..., None])[..., 0]
     vel_b = (R @ (v[:, :3] + torch.linalg.cross(v[:, 3:], x_body))[..., None])[..., 0]
@@ -93,10 +92,10 @@ def test_A_and_motion_cross_are_adjoints():
     close(vel_b, vel_w, 1e-12, "A maps twists")
 
 
-def test_cmtm_composition():
+def test_cmtm_composition(gen):
     B = 5
-    R1, p1, v1, a1 = rand_R(B), rn(B, 3), rn(B, 6), rn(B, 6)
-    R2, p2, v2, a2 = rand_R(B), rn(B, 3), rn(B, 6), rn(B, 6)
+    R1, p1, v1, a1 = rand_R(gen, B), rn(gen, B, 3), rn(gen, B, 6), rn(gen, B, 6)
+    R2, p2, v2, a2 = rand_R(gen, B), rn(gen, B, 3), rn(gen, B, 6), rn(gen, B, 6)
     X12 = sp.cmtm(sp.A(p1, R1), v1, a1) @ sp.cmtm(sp.A(p2, R2), v2, a2)
     A2i = sp.A_inv(p2, R2)
     u = (A2i @ v1[..., None])[..., 0]
@@ -106,20 +105,20 @@ def test_cmtm_composition():
     close(X12, sp.cmtm(sp.A(p, R), v, a), 1e-11, "X1 X2 = X(A1 A2, A2^-1 v1 + v2, ...)")
 
 
-def test_force_identity_eq35():
-    a, h = rn(6, 6), rn(6, 6)
+def test_force_identity_eq35(gen):
+    a, h = rn(gen, 6, 6), rn(gen, 6, 6)
     lhs = sp.motion_cross(a).transpose(-1, -2) @ h[..., None]
     rhs = sp.force_cross(h) @ a[..., None]
     close(lhs, rhs, 1e-13, "[a.]^T h = [h ^.] a")
     close(sp.cross_force_dual(a, h), lhs[..., 0], 1e-13, "cross_force_dual")
 
 
-def test_D_matrix_eq19_by_finite_differences():
+def test_D_matrix_eq19_by_finite_differences(gen):
     """f = M dv - [v.]^T M v: df/d(dv) = M and df/dv = -D with D = [(M v) ^.] + [v.]^T M."""
-    m, c, Ic = torch.tensor(2.3, dtype=DT), rn(3), rn(3, 3)
+    m, c, Ic = torch.tensor(2.3, dtype=DT), rn(gen, 3), rn(gen, 3, 3)
     Ic = Ic @ Ic.T + torch.eye(3, dtype=DT)
     M = sp.inertia_matrix(m, c, Ic)
-    v, dv = rn(6), rn(6)
+    v, dv = rn(gen, 6), rn(gen, 6)
     f = lambda v_, dv_: M @ dv_ - sp.motion_cross(v_).T @ M @ v_
     eps = 1e-6
     Jv = torch.stack([(f(v + eps * E6[k], dv) - f(v - eps * E6[k], dv)) / (2 * eps) for k in range(6)], -1)
@@ -129,11 +128,11 @@ def test_D_matrix_eq19_by_finite_differences():
     close(Jdv, M, 1e-8, "df/ddv = M")
 
 
-def test_eq15_variation_of_X():
+def test_eq15_variation_of_X(gen):
     """dX/ds = X [(S dx) ^.] along the curve (A0 Exp(s alpha), v + s dv_, dv + s ddv_) (Eqs. 11-15)."""
     B = 3
-    R0, p0, v, dv = rand_R(B), rn(B, 3), rn(B, 6), rn(B, 6)
-    dx = rn(B, 18)
+    R0, p0, v, dv = rand_R(gen, B), rn(gen, B, 3), rn(gen, B, 6), rn(gen, B, 6)
+    dx = rn(gen, B, 18)
 
     def X_at(s):
         Rs, ps = se3_exp(s * dx[:, :6])
@@ -147,24 +146,24 @@ def test_eq15_variation_of_X():
     close(dX, X @ sp.xi_cross(dxi), 1e-7, "Eq. 15")
 
 
-def test_S_is_invertible():
-    v, dv = rn(4, 6), rn(4, 6)
+def test_S_is_invertible(gen):
+    v, dv = rn(gen, 4, 6), rn(gen, 4, 6)
     Si = torch.linalg.inv(sp.S(v, dv))
     # the closed form: [[E,0,0],[[v.],E,0],[[dv.],[v.],2E]]
     close(Si[:, 12:, :6], sp.motion_cross(dv), 1e-12, "S^-1 bottom-left = [dv.]")
     close(Si[:, 6:12, :6], sp.motion_cross(v), 1e-12, "S^-1 [v.]")
 
 
-def test_S_inverse():
-    v, dv = rn(4, 6), rn(4, 6)
+def test_S_inverse(gen):
+    v, dv = rn(gen, 4, 6), rn(gen, 4, 6)
     E18 = torch.eye(18, dtype=DT)
     close(sp.S(v, dv) @ sp.S_inv(v, dv), E18.expand(4, 18, 18), 1e-13, "S S^-1")
     close(sp.S_inv(v, dv) @ sp.S(v, dv), E18.expand(4, 18, 18), 1e-13, "S^-1 S")
 
 
 # ---- structured forms = dense matrices ---------------------------------------------------------------
-def test_structured_transforms_equal_dense():
-    R, p, v, h = rand_R(2, 3), rn(2, 3, 3), rn(2, 3, 6), rn(2, 3, 6)
+def test_structured_transforms_equal_dense(gen):
+    R, p, v, h = rand_R(gen, 2, 3), rn(gen, 2, 3, 3), rn(gen, 2, 3, 6), rn(gen, 2, 3, 6)
     Am = sp.A(p, R)
     mv = lambda M, x: (M @ x[..., None])[..., 0]
     close(sp.A_inv(p, R), torch.linalg.inv(Am), 1e-12, "A_inv")
@@ -179,19 +178,19 @@ def test_structured_transforms_equal_dense():
     close(so3.skew(v[..., :3]) @ h[..., :3, None], torch.linalg.cross(v[..., :3], h[..., :3])[..., None], 1e-14, "skew")
 
 
-def test_inertia_matrix_vs_pinocchio():
-    m, c, Ic = 1.7, rn(3), rn(3, 3)
+def test_inertia_matrix_vs_pinocchio(gen):
+    m, c, Ic = 1.7, rn(gen, 3), rn(gen, 3, 3)
     Ic = Ic @ Ic.T
     ref = pin.Inertia(m, c.numpy(), Ic.numpy()).matrix()
     close(sp.inertia_matrix(torch.tensor(m, dtype=DT), c, Ic), torch.as_tensor(ref), 1e-13, "Eq. 16")
 
 
 # ---- SO(3) --------------------------------------------------------------------------------------------------
-def _rotvecs():
-    ax = rn(6, 3)
+def _rotvecs(gen):
+    ax = rn(gen, 6, 3)
     ax = ax / ax.norm(dim=-1, keepdim=True)
     ang = torch.tensor([1e-9, 1e-5, 0.3, 1.7, np.pi - 1e-4, np.pi - 1e-7], dtype=DT)[:, None]
-    return torch.cat((ax * ang, _in_ball(rn(20, 3))), 0)
+    return torch.cat((ax * ang, _in_ball(rn(gen, 20, 3))), 0)
 
 
 def _in_ball(r):
@@ -200,8 +199,8 @@ def _in_ball(r):
     return r / t * torch.remainder(t, np.pi - 1e-3)
 
 
-def test_exp_log_round_trip_and_scipy():
-    r = _rotvecs()
+def test_exp_log_round_trip_and_scipy(gen):
+    r = _rotvecs(gen)
     R = so3.exp(r)
     close(R, torch.as_tensor(Rot.from_rotvec(r.numpy()).as_matrix()), 1e-14, "exp vs scipy")
     close(R.transpose(-1, -2) @ R, torch.eye(3, dtype=DT).expand_as(R), 1e-14, "orthonormal")
@@ -214,9 +213,9 @@ def test_exp_log_round_trip_and_scipy():
     close(so3.log(torch.eye(3, dtype=DT)), torch.zeros(3, dtype=DT), 0.0, "log(E)")
 
 
-def test_right_jacobian_by_finite_differences():
+def test_right_jacobian_by_finite_differences(gen):
     """R(r + e dr) = R(r) exp(e Jr(r) dr) + O(e^2): Jr by central differences of log(R^T R(r + e dr))."""
-    r = torch.cat((_rotvecs()[:5], _in_ball(rn(5, 3))))
+    r = torch.cat((_rotvecs(gen)[:5], _in_ball(rn(gen, 5, 3))))
     eps = 1e-6
     R = so3.exp(r)
     Jfd = torch.stack([(so3.log(R.transpose(-1, -2) @ so3.exp(r + eps * e))
@@ -232,9 +231,9 @@ def test_right_jacobian_by_finite_differences():
           1e-9, "Jr^-1 Jr")
 
 
-def test_right_jacobian_dot_by_finite_differences():
-    r0 = torch.cat((torch.tensor([[1e-7, -2e-7, 3e-8], [1e-3, 0.0, 2e-3]], dtype=DT), _in_ball(rn(6, 3))))
-    r1, r2 = rn(8, 3), rn(8, 3)
+def test_right_jacobian_dot_by_finite_differences(gen):
+    r0 = torch.cat((torch.tensor([[1e-7, -2e-7, 3e-8], [1e-3, 0.0, 2e-3]], dtype=DT), _in_ball(rn(gen, 6, 3))))
+    r1, r2 = rn(gen, 8, 3), rn(gen, 8, 3)
     h = 1e-5
     Jt = lambda t: so3.right_jacobian(r0 + t * r1 + t * t * r2)
     fd = (Jt(h) - Jt(-h)) / (2 * h)
@@ -246,17 +245,17 @@ def test_right_jacobian_dot_by_finite_differences():
     close(wdot, wdot_fd, 1e-8, "w_dot")
 
 
-def test_local_angular_velocity_is_right_jacobian_times_rate():
+def test_local_angular_velocity_is_right_jacobian_times_rate(gen):
     """R^T R_dot = [(Jr r_dot) x] (the convention the spherical/free joints rely on)."""
-    r, rd = _in_ball(rn(6, 3)), rn(6, 3)
+    r, rd = _in_ball(rn(gen, 6, 3)), rn(gen, 6, 3)
     h = 1e-6
     Rd = (so3.exp(r + h * rd) - so3.exp(r - h * rd)) / (2 * h)
     W = so3.exp(r).transpose(-1, -2) @ Rd
     close(so3.vex(W), (so3.right_jacobian(r) @ rd[..., None])[..., 0], 1e-8, "w = Jr r_dot")
 
 
-def test_quaternion_round_trips_and_scipy():
-    r = _rotvecs()
+def test_quaternion_round_trips_and_scipy(gen):
+    r = _rotvecs(gen)
     qt = so3.rotvec_to_quat(r)
     sc = Rot.from_rotvec(r.numpy()).as_quat()  # x y z w
     ref = torch.as_tensor(np.concatenate((sc[:, 3:], sc[:, :3]), 1))
@@ -273,8 +272,8 @@ def test_quaternion_round_trips_and_scipy():
         close(so3.quat_to_matrix(so3.matrix_to_quat(R)), R, 1e-14, "matrix -> quat -> matrix")
 
 
-def test_so3_float32():
-    r = _in_ball(rn(10, 3)).float()
+def test_so3_float32(gen):
+    r = _in_ball(rn(gen, 10, 3)).float()
     R = so3.exp(r)
     assert R.dtype == torch.float32
     close(so3.log(R).double(), r.double(), 1e-5, "float32 round trip")
@@ -294,9 +293,9 @@ def _small_chain():
     return b.build(floating_base=True)
 
 
-def test_recursion_equals_dense_cmtm_product():
+def test_recursion_equals_dense_cmtm_product(gen):
     m = _small_chain()
-    q, qd, qdd = rn(3, m.nq), rn(3, m.nv), rn(3, m.nv)
+    q, qd, qdd = rn(gen, 3, m.nq), rn(gen, 3, m.nv), rn(gen, 3, m.nv)
     fk = tc.forward_kinematics(m, q, qd, qdd)
     Xfk = fk.X  # (3, L, 18, 18)
     Z3 = torch.zeros(3, dtype=DT)
