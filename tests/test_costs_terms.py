@@ -9,8 +9,17 @@ from torch_cmtm.costs import (Box, Capsule, Context, JointPositionLimit, JointVe
                               SelfCollision, Smoothness, Sphere, TorqueLimit, ViaPoint, WrenchLimit, ZMPSupport,
                               max_violation, total_penalty)
 
+from oracles import assert_rel as _assert_rel
+
 torch.set_num_threads(1)
 D = torch.float64
+# residuals against Pinocchio-based references, relative to max(1, scale); set ~100x above the worst error
+# measured with `pytest tests/test_costs_terms.py --oracle-errors` (4.0e-16, WrenchLimit)
+TOL = 5e-14
+
+
+def assert_rel(ours, ref, tol, what):
+    _assert_rel(ours, ref, tol, what, floor=1.0)
 
 URDF = """<robot name="hopper">
   <link name="base"><inertial><origin xyz="0 0 0.05"/><mass value="3.0"/>
@@ -108,11 +117,11 @@ def test_torque_and_velocity_and_position_limits_vs_pinocchio(hopper):
     # URDF effort limits: j1 12, j2 8; the free joint is unlimited
     g = TorqueLimit(m).residual(ctx).reshape(2, 3, 2).numpy()
     ref = np.abs(tau[..., [m.v_slice("j1").start, m.v_slice("j2").start]]) - np.array([12.0, 8.0])
-    assert np.abs(g - ref).max() < 1e-10
+    assert_rel(g, ref, TOL, "TorqueLimit vs Pinocchio")
     g = TorqueLimit(m, {"j2": 0.5}).residual(ctx).reshape(2, 3, 1).numpy()
-    assert np.abs(g[..., 0] - (np.abs(tau[..., m.v_slice("j2").start]) - 0.5)).max() < 1e-10
+    assert_rel(g[..., 0], np.abs(tau[..., m.v_slice("j2").start]) - 0.5, TOL, "TorqueLimit (dict) vs Pinocchio")
     g = TorqueLimit(m, 1.0).residual(ctx).reshape(2, 3, 2).numpy()  # float: every joint but the free one
-    assert np.abs(g - (np.abs(tau[..., 6:]) - 1.0)).max() < 1e-10
+    assert_rel(g, np.abs(tau[..., 6:]) - 1.0, TOL, "TorqueLimit (float) vs Pinocchio")
     gv = JointVelocityLimit(m).residual(ctx).reshape(2, 3, 2).numpy()
     assert np.abs(gv - (np.abs(qd[..., 6:].numpy()) - np.array([3.0, 4.0]))).max() < 1e-15
     gp = JointPositionLimit(m).residual(ctx).reshape(2, 3, 4).numpy()
@@ -138,12 +147,12 @@ def test_zmp_and_wrench_vs_pinocchio(hopper):
         e = b - a
         n = np.array([e[1], -e[0]]) / np.linalg.norm(e)
         ref = n[0] * (zx - a[0]) + n[1] * (zy - a[1]) + 0.01
-        assert np.abs(g[..., k] - ref).max() < 1e-9
+        assert_rel(g[..., k], ref, TOL, "ZMPSupport vs Pinocchio")
     lo = np.array([-np.inf, -5, 0, -np.inf, -np.inf, -1.0])
     up = np.array([np.inf, 5, 60, 2.0, np.inf, np.inf])
     gw = WrenchLimit(m, lo, up).residual(ctx).reshape(2, 3, 6).numpy()
     ref = np.concatenate((F[..., [1, 2, 3]] - up[[1, 2, 3]], lo[[1, 2, 5]] - F[..., [1, 2, 5]]), -1)
-    assert np.abs(gw - ref).max() < 1e-9
+    assert_rel(gw, ref, TOL, "WrenchLimit vs Pinocchio")
 
 
 def test_points_via_obstacles_selfcollision_vs_pinocchio(hopper):
@@ -163,12 +172,12 @@ def test_points_via_obstacles_selfcollision_vs_pinocchio(hopper):
         pin.framesForwardKinematics(pm, pd, qp)
         world.append({n: pd.oMf[pm.getFrameId(n)].act(off) for n in ("l1", "l2", "foot")})
     foot = np.array([f["foot"] for f in frames]).reshape(3, 2, 3)
-    assert np.abs(ctx.point("foot").numpy() - foot).max() < 1e-12
+    assert_rel(ctx.point("foot"), foot, TOL, "Context.point vs Pinocchio")
     # via point at the last sample
     tgt = np.array([0.1, 0.2, -0.3])
     g = ViaPoint(m, "foot", (0, 0, 0), -1, tgt, tol=0.01).residual(ctx)
     assert g.shape == (3, 1)
-    assert np.abs(g[:, 0].numpy() - (np.linalg.norm(foot[:, -1] - tgt, axis=-1) - 0.01)).max() < 1e-12
+    assert_rel(g[:, 0], np.linalg.norm(foot[:, -1] - tgt, axis=-1) - 0.01, TOL, "ViaPoint vs Pinocchio")
     # obstacle distances: closed form of numpy on Pinocchio's points
     pts = [("l1", off, 0.05), ("l2", off, 0.04), ("foot", off, 0.03)]
     obs = [Sphere([0.2, 0.1, -0.2], 0.1), Capsule([-0.3, 0, -0.4], [0.3, 0.1, -0.4], 0.05)]
@@ -182,13 +191,13 @@ def test_points_via_obstacles_selfcollision_vs_pinocchio(hopper):
     for backend in ("auto", "fcl", "closed_form"):
         g = ObstacleDistance(m, pts, obs, margin=0.02, backend=backend).residual(ctx).numpy()
         assert g.shape == (3, 2 * 3 * 2)
-        assert np.abs(g - ref).max() < 1e-9
+        assert_rel(g, ref, TOL, f"ObstacleDistance ({backend}) vs Pinocchio points")
     sc = SelfCollision(m, pts, min_distance=0.01, exclude=[(0, 1)])
     assert sc.pairs == [(0, 2)]  # (0, 1) excluded; l2 and foot are one body (fixed joint)
     g = sc.residual(ctx).reshape(3, 2, -1).numpy()
     for k, (i, j) in enumerate(sc.pairs):
         ref = 0.01 - (np.linalg.norm(c[..., i, :] - c[..., j, :], axis=-1) - r[i] - r[j])
-        assert np.abs(g[..., k] - ref).max() < 1e-12
+        assert_rel(g[..., k], ref, TOL, "SelfCollision vs Pinocchio points")
 
 
 def test_context_fk_and_points_agree():

@@ -1,6 +1,6 @@
 """The C++ extension ``torch_cmtm._C`` against the pure-torch reference (and Pinocchio for torques).
 
-Every C++ function must give the reference's numbers to 1e-12 (float64) / ~1e-5 (float32) relative to
+Every C++ function must give the reference's numbers to 3e-13 (float64) / 1e-5 (float32) relative to
 the output's magnitude, for any batch shape, non-contiguous inputs and thread count, and bad input must
 raise a Python error. The extension must have loaded: a broken build cannot hide behind the fallback.
 """
@@ -17,12 +17,16 @@ from torch_cmtm import _cpp
 from torch_cmtm.algorithms import dynamics as dyn
 from torch_cmtm.algorithms import kinematics as kin
 
-from oracles import ROBOTS, erd_path, load_pair, to_pin
+from oracles import ROBOTS, erd_path, load_pair, record, rel_error, to_pin
 from oracles import random_state as random_state_np
 
 torch.set_num_threads(1)
 
-TOL = {torch.float64: 1e-12, torch.float32: 1e-5}
+# relative to 1 + max |reference|; measured (`pytest tests/test_cpp.py --oracle-errors`, AVX2 build): float64
+# 2.5e-15 (mass matrix; every other output <= 7.8e-16), float32 1.5e-6 (mass matrix; others <= 3.5e-7);
+# Pinocchio's rnea 1.5e-16. float64 is set ~100x above; float32 stays at the 1e-5 it had (6x margin).
+TOL = {torch.float64: 3e-13, torch.float32: 1e-5}
+TOL_PIN = 3e-13
 FORCED = os.environ.get("TORCH_CMTM_FORCE_TORCH", "0") not in ("", "0")
 
 
@@ -61,7 +65,7 @@ def test_portable_and_avx2_builds_agree():
             outs.append(torch.load(path))
     assert [o[0] for o in outs] == ["avx2", "portable"]
     for a, b in zip(outs[0][1:], outs[1][1:]):
-        assert torch.allclose(a, b, rtol=1e-12, atol=1e-9)
+        assert record("AVX2 vs portable build", rel_error(a, b, floor=1.0)) <= TOL[torch.float64]
 
 
 # ---- models -------------------------------------------------------------------------------------------
@@ -132,6 +136,7 @@ def assert_close(got, want, tol, what=""):
     assert got.dtype == want.dtype, f"{what}: dtype {got.dtype} != {want.dtype}"
     err = float((got - want).abs().max()) if want.numel() else 0.0
     scale = 1.0 + (float(want.abs().max()) if want.numel() else 0.0)
+    record(f"C++ vs reference {what} [{str(want.dtype).split('.')[-1]}]", err / scale)
     assert err <= tol * scale, f"{what}: max error {err:.3g} > {tol:.1g} * {scale:.3g}"
 
 
@@ -207,7 +212,7 @@ def test_non_unit_revolute_axis():
     q, qd, qdd, ba = random_state(m, (3,), torch.float64, seed=5)
     bs, _ = _cpp.forward(m, q, qd, qdd, ba, False)
     for i, (x, y) in enumerate(zip(bs, kin.body_states(m, q, qd, qdd, ba))):
-        assert_close(x, y, 1e-12, f"states[{i}]")
+        assert_close(x, y, TOL[torch.float64], f"states[{i}]")
 
 
 def test_base_acc_forms(gen):
@@ -219,9 +224,9 @@ def test_base_acc_forms(gen):
     row = torch.randn(3, 6, generator=gen, dtype=torch.float64)  # broadcasts over the leading batch dim
     for ba in (g, g.expand(2, 3, 6), per, row):
         want = ref_rnea(m, q, qd, qdd, ba.expand(2, 3, 6))
-        assert_close(_cpp.rnea(m, q, qd, qdd, ba), want, 1e-12, "tau")
+        assert_close(_cpp.rnea(m, q, qd, qdd, ba), want, TOL[torch.float64], "tau")
         assert_close(_cpp.external_wrench(m, q, qd, qdd, ba), ref_wrench(m, q, qd, qdd, ba.expand(2, 3, 6)),
-                     1e-12, "F")
+                     TOL[torch.float64], "F")
 
 
 def test_non_contiguous_inputs():
@@ -233,7 +238,7 @@ def test_non_contiguous_inputs():
     ba = torch.randn(6, 12, generator=g, dtype=torch.float64)[:, ::2]
     assert not (q.is_contiguous() or qd.is_contiguous() or qdd.is_contiguous() or ba.is_contiguous())
     qc, qdc, qddc, bac = (x.contiguous() for x in (q, qd, qdd, ba))
-    compare(all_outputs(m, q, qd, qdd, ba, _cpp), all_outputs(m, qc, qdc, qddc, bac, None), 1e-12)
+    compare(all_outputs(m, q, qd, qdd, ba, _cpp), all_outputs(m, qc, qdc, qddc, bac, None), TOL[torch.float64])
 
 
 def test_threads_identical():
@@ -268,11 +273,11 @@ def test_rnea_matches_pinocchio():
     for i in range(3):
         qp, vp, ap = to_pin(m, pm, q[i].numpy(), qd[i].numpy(), qdd[i].numpy())
         want = pin.rnea(pm, pd, qp, vp, ap)[P]
-        assert np.abs(tau[i] - want).max() <= 1e-10 * (1 + np.abs(want).max())
+        assert record("C++ rnea vs pin.rnea", np.abs(tau[i] - want).max() / (1 + np.abs(want).max())) <= TOL_PIN
         H = _cpp.mass_matrix(m, q[i]).numpy()
         Hp = pin.crba(pm, pd, qp)
         Hp = np.triu(Hp) + np.triu(Hp, 1).T
-        assert np.abs(H - Hp[np.ix_(P, P)]).max() <= 1e-10 * (1 + np.abs(Hp).max())
+        assert record("C++ crba vs pin.crba", np.abs(H - Hp[np.ix_(P, P)]).max() / (1 + np.abs(Hp).max())) <= TOL_PIN
 
 
 # ---- bad input -----------------------------------------------------------------------------------------

@@ -1,6 +1,8 @@
 """C++ Jacobian / VJP kernels (csrc/vjp.cpp, csrc/jacobians.cpp) against the pure-torch reference
 (torch_cmtm.algorithms.derivatives, itself checked against Pinocchio's computeRNEADerivatives), on Panda,
-Talos (floating base), G1 and a spherical/prismatic ModelBuilder model; float64 to 1e-12, float32 ~1e-4."""
+Talos (floating base), G1 and a spherical/prismatic ModelBuilder model; float64 to 3e-13, float32 1e-4 (see TOL)."""
+import sys
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -13,6 +15,7 @@ from torch_cmtm.algorithms import dynamics as dyn
 from torch_cmtm.algorithms.kinematics import body_states
 
 import oracles
+from oracles import record
 
 pytestmark = pytest.mark.skipif(not cd.available(), reason=(
     "C++ derivative kernels not available: torch_cmtm._C is not built with csrc/vjp.cpp and csrc/jacobians.cpp "
@@ -58,12 +61,17 @@ def _states(m, shape, dtype, seed=0):
 
 
 def _close(a, b, tol):
+    """``max |a - b| / max(1, max |b|) < tol``, recorded per calling test and dtype (``--oracle-errors``)."""
     scale = max(float(b.abs().max()), 1.0)
     err = float((a - b).abs().max()) / scale
+    record(f"{sys._getframe(1).f_code.co_name} [{str(b.dtype).split('.')[-1]}]", err)
     assert err < tol, f"relative error {err:.3e} >= {tol:.0e}"
 
 
-TOL = {torch.float64: 1e-12, torch.float32: 1e-4}
+# relative to max(1, max |reference|), ~100x above the worst errors measured with
+# `pytest tests/test_cpp_derivatives.py --oracle-errors` (AVX2 build): float64 2.7e-15 (VJPs), Pinocchio's
+# computeRNEADerivatives 6.3e-16; float32 1.5e-6 (VJPs; the 1e-4 it had is 70x above)
+TOL = {torch.float64: 3e-13, torch.float32: 1e-4}
 ROBOTS = ["panda", "talos", "g1", "spherical"]
 SHAPES = [(), (3,), (2, 3)]
 
@@ -132,7 +140,7 @@ def test_public_gradients_equal_on_both_backends():
     finally:
         tc.set_backend(ref_backend)
     for x, y in zip(g_cpp, g_torch):
-        _close(x, y, 1e-12)
+        _close(x, y, TOL[torch.float64])
 
 
 @pytest.mark.parametrize("name", ROBOTS)
@@ -178,7 +186,7 @@ def test_jacobians_are_the_vjps(gen):
     dt, dF = cd.dynamics_jacobians(m, bs, fr, qd)
     want = torch.einsum("bi,btij->btj", gt, dt) + torch.einsum("bi,btij->btj", gF, dF)
     got = torch.stack(cd.dynamics_vjp(m, bs, fr, qd, gt, gF), 1)
-    _close(got, want, 1e-12)
+    _close(got, want, TOL[torch.float64])
 
 
 def test_pinocchio_rnea_derivatives():
@@ -197,7 +205,7 @@ def test_pinocchio_rnea_derivatives():
         dq, dv, da = pin.computeRNEADerivatives(pm, pdata, qp, vp, ap)
         da = np.triu(da) + np.triu(da, 1).T
         for k, ref in enumerate((dq, dv, da)):
-            _close(dt[i, k], torch.as_tensor(ref[np.ix_(P, P)]), 1e-10)
+            _close(dt[i, k], torch.as_tensor(ref[np.ix_(P, P)]), TOL[torch.float64])
 
 
 def test_non_contiguous_inputs(gen):
@@ -209,13 +217,13 @@ def test_non_contiguous_inputs(gen):
     gt = torch.randn(m.nv, 4, 3, generator=gen, dtype=torch.float64).permute(1, 2, 0)
     tfr = dyn.Forces(None, tfj)
     for x, y in zip(cd.dynamics_vjp(m, tbs, tfr, tqd, gt, None), der.dynamics_vjp(m, tbs, tfr, tqd, gt, None)):
-        _close(x, y, 1e-12)
+        _close(x, y, TOL[torch.float64])
     for x, y in zip(cd.dynamics_jacobians(m, tbs, tfr, tqd), der.dynamics_jacobians(m, tbs, tfr, tqd)):
-        _close(x, y, 1e-12)
+        _close(x, y, TOL[torch.float64])
     cot = [torch.randn(x.shape[::-1], generator=gen, dtype=torch.float64).permute(*range(x.dim() - 1, -1, -1))
            for x in (tbs.R, tbs.p, tbs.v, tbs.a)]
     for x, y in zip(cd.fk_vjp(m, tbs, tqd, *cot), der.fk_vjp(m, tbs, tqd, *cot)):
-        _close(x, y, 1e-12)
+        _close(x, y, TOL[torch.float64])
 
 
 def test_threads_give_same_result(gen):

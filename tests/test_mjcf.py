@@ -1,8 +1,8 @@
 """MJCF loader against MuJoCo (mj_kinematics, mj_objectVelocity/Acceleration, mj_inverse) and Pinocchio.
 
 Oracles: MuJoCo's own compiled model and its recursions; Pinocchio's ``buildModelFromMJCF`` + ``rnea``
-for the spherical arm of the seed paper (section 3.1). float64, tolerance 1e-10 relative to the torque
-scale (1e-12 for poses).
+for the spherical arm of the seed paper (section 3.1). float64, tolerances relative to max(1, scale) set
+from the measured errors (TOL_* below).
 """
 from __future__ import annotations
 
@@ -19,11 +19,19 @@ from torch_cmtm.loaders.mjcf import MujocoStateMap, load_mjcf
 from torch_cmtm.model import ModelError
 
 from mjcf_gen import random_mjcf_tree
+from oracles import assert_rel
 
 torch.set_num_threads(1)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARM = os.path.join(ROOT, "models", "spherical_arm.xml")
 N_STATES = 20
+# relative to max(1, scale), ~100x above the worst errors measured with `pytest tests/test_mjcf.py
+# --oracle-errors`: torques against mj_inverse / pin.rnea 2.5e-15, poses 1.4e-15, twists and accelerations
+# 2.7e-15, state-map round trips and batched vs one-by-one FK 7.6e-16
+TOL_TAU = 3e-13
+TOL_POSE = 2e-13
+TOL_VEL = 3e-13
+TOL_MAP = 1e-13
 # (seed, n_bodies, floating, joint_types)
 TREES = [(s, 6 + s % 7, False, ("ball", "hinge", "slide")) for s in range(8)] + \
         [(100 + s, 5 + s % 6, True, ("ball", "hinge", "slide")) for s in range(6)] + \
@@ -72,19 +80,9 @@ def _body_name(mj, i):
     return "world" if i == 0 else (mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}")
 
 
-def _fk(model, q, qd=None, qdd=None):
-    """forward_kinematics one state at a time: batched calls currently fail in the pure-torch path
-    (spatial.inv_transform_motion: linalg.cross does not broadcast link_p (L,3) against (B,L,3))."""
-    per = [tc.forward_kinematics(model, q[k], None if qd is None else qd[k], None if qdd is None else qdd[k])
-           for k in range(q.shape[0])]
-    return tc.FKResult(*(torch.stack(x) for x in zip(*per)))
-
-
-def _check_tau(tau, ref):
-    scale = max(1.0, float(ref.abs().max()))
-    err = float((tau - ref).abs().max())
-    assert err <= 1e-10 * scale, f"max |tau - tau_ref| = {err:.3e} (scale {scale:.3g})"
-    return err
+def _check_tau(tau, ref, what):
+    """``max |tau - tau_ref| <= TOL_TAU * max(1, max |tau_ref|)``."""
+    assert_rel(tau, ref, TOL_TAU, what, floor=1.0)
 
 
 # ---------------------------------------------------------------------------------------------- generator
@@ -118,10 +116,11 @@ def test_inverse_dynamics_random_trees(seed, n, floating, jt):
     assert np.allclose(model.gravity.numpy(), mj.opt.gravity)
     sm = MujocoStateMap(model, mj)
     q, qd, qdd = _states(model, N_STATES, seed)
-    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), _mj_inverse(mj, sm, q, qd, qdd))
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), _mj_inverse(mj, sm, q, qd, qdd), "random tree tau vs mj_inverse")
     # another gravity, passed per call to us and set in MuJoCo
     g = torch.tensor([1.0, -2.0, 3.0], dtype=torch.float64)
-    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), _mj_inverse(mj, sm, q, qd, qdd, g.numpy()))
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), _mj_inverse(mj, sm, q, qd, qdd, g.numpy()),
+               "random tree tau vs mj_inverse")
 
 
 @pytest.mark.parametrize("seed,n,floating,jt", TREES[::2])
@@ -135,31 +134,63 @@ def test_kinematics_random_trees(seed, n, floating, jt):
     model = load_mjcf(xml)
     sm = MujocoStateMap(model, mj)
     q, qd, qdd = _states(model, 6, seed + 1)
-    fk = _fk(model, q, qd, qdd)
+    fk = tc.forward_kinematics(model, q, qd, qdd)  # batched (6 states)
     qpos, qvel, qacc = (x.numpy() for x in sm.mujoco_state(q, qd, qdd))
     d = mujoco.MjData(mj)
     res = np.zeros(6)
+    bodies = [model.link(_body_name(mj, i)) for i in range(mj.nbody)]
+    sites = [model.link(mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_SITE, s)) for s in range(mj.nsite)]
+    ref = {k: [] for k in ("p", "R", "v", "w", "a", "dw", "site_p", "site_R")}
     for k in range(q.shape[0]):
         d.qpos[:], d.qvel[:] = qpos[k], qvel[k]
         mujoco.mj_forward(mj, d)
         d.qacc[:] = qacc[k]
         mujoco.mj_rnePostConstraint(mj, d)
+        ref["p"].append(d.xpos.copy())
+        ref["R"].append(d.xmat.reshape(-1, 3, 3).copy())
+        ref["site_p"].append(d.site_xpos.copy())
+        ref["site_R"].append(d.site_xmat.reshape(-1, 3, 3).copy())
+        vel, acc = [], []
         for i in range(mj.nbody):
-            li = model.link(_body_name(mj, i))
-            np.testing.assert_allclose(fk.p[k, li].numpy(), d.xpos[i], atol=1e-12, rtol=0)
-            np.testing.assert_allclose(fk.R[k, li].numpy(), d.xmat[i].reshape(3, 3), atol=1e-12, rtol=0)
             mujoco.mj_objectVelocity(mj, d, mujoco.mjtObj.mjOBJ_XBODY, i, res, 1)
-            np.testing.assert_allclose(fk.v[k, li].numpy(), res[3:], atol=1e-11, rtol=0)
-            np.testing.assert_allclose(fk.w[k, li].numpy(), res[:3], atol=1e-11, rtol=0)
+            vel.append(res.copy())
             mujoco.mj_objectAcceleration(mj, d, mujoco.mjtObj.mjOBJ_XBODY, i, res, 1)
-            # MuJoCo gives the classical acceleration R^T p_ddot = dv + w x v
-            cls = fk.dv[k, li] + torch.cross(fk.w[k, li], fk.v[k, li], dim=-1)
-            np.testing.assert_allclose(cls.numpy(), res[3:], atol=1e-10, rtol=0)
-            np.testing.assert_allclose(fk.dw[k, li].numpy(), res[:3], atol=1e-10, rtol=0)
-        for s in range(mj.nsite):
-            li = model.link(mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_SITE, s))
-            np.testing.assert_allclose(fk.p[k, li].numpy(), d.site_xpos[s], atol=1e-12, rtol=0)
-            np.testing.assert_allclose(fk.R[k, li].numpy(), d.site_xmat[s].reshape(3, 3), atol=1e-12, rtol=0)
+            acc.append(res.copy())
+        vel, acc = np.array(vel), np.array(acc)
+        ref["v"].append(vel[:, 3:]); ref["w"].append(vel[:, :3])
+        ref["a"].append(acc[:, 3:]); ref["dw"].append(acc[:, :3])
+    ref = {k: np.array(v) for k, v in ref.items()}
+    assert_rel(fk.p[:, bodies], ref["p"], TOL_POSE, "body positions vs xpos", floor=1.0)
+    assert_rel(fk.R[:, bodies], ref["R"], TOL_POSE, "body rotations vs xmat", floor=1.0)
+    assert_rel(fk.v[:, bodies], ref["v"], TOL_VEL, "body linear velocity vs mj_objectVelocity", floor=1.0)
+    assert_rel(fk.w[:, bodies], ref["w"], TOL_VEL, "body angular velocity vs mj_objectVelocity", floor=1.0)
+    # MuJoCo gives the classical acceleration R^T p_ddot = dv + w x v
+    cls = fk.dv[:, bodies] + torch.cross(fk.w[:, bodies], fk.v[:, bodies], dim=-1)
+    assert_rel(cls, ref["a"], TOL_VEL, "body linear acceleration vs mj_objectAcceleration", floor=1.0)
+    assert_rel(fk.dw[:, bodies], ref["dw"], TOL_VEL, "body angular acceleration vs mj_objectAcceleration",
+               floor=1.0)
+    assert_rel(fk.p[:, sites], ref["site_p"], TOL_POSE, "site positions vs site_xpos", floor=1.0)
+    assert_rel(fk.R[:, sites], ref["site_R"], TOL_POSE, "site rotations vs site_xmat", floor=1.0)
+
+
+@pytest.mark.parametrize("backend", ["torch", "auto"])
+@pytest.mark.parametrize("seed,n,floating,jt", TREES[1::3])
+def test_batched_fk_equals_one_by_one(seed, n, floating, jt, backend):
+    """Batched forward kinematics on MJCF models ((B,) and (B, T) batches, both backends) equals one call
+    per state (it once failed in the pure-torch path: link offsets did not broadcast over the batch)."""
+    model = load_mjcf(random_mjcf_tree(seed, n, jt, floating=floating))
+    q, qd, qdd = _states(model, 6, seed + 2)
+    with tc.use_backend(backend):
+        fk = tc.forward_kinematics(model, q, qd, qdd)
+        fk2 = tc.forward_kinematics(model, q.reshape(2, 3, -1), qd.reshape(2, 3, -1), qdd.reshape(2, 3, -1))
+        per = [tc.forward_kinematics(model, q[k], qd[k], qdd[k]) for k in range(6)]
+    L = len(model.link_names)
+    for name, a, b in zip(("R", "p", "v", "w", "dv", "dw"), fk, fk2):
+        one = torch.stack([getattr(f, name) for f in per])
+        assert a.shape == one.shape and one.shape[:2] == (6, L)
+        assert b.shape == (2, 3) + one.shape[1:]
+        assert_rel(a, one, TOL_MAP, f"batched FK vs one by one [{backend}]", floor=1.0)
+        assert_rel(b.reshape(one.shape), one, TOL_MAP, f"(B, T) FK vs one by one [{backend}]", floor=1.0)
 
 
 def test_state_map_round_trip_and_float32(gen):
@@ -175,9 +206,9 @@ def test_state_map_round_trip_and_float32(gen):
     qpos, qvel, qacc = sm.mujoco_state(q, qd, qdd)
     q2, qd2, qdd2 = sm.velocities(qpos, qvel, qacc)
     for a, b in ((q, q2), (qd, qd2), (qdd, qdd2)):
-        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+        assert_rel(b, a, TOL_MAP, "state map round trip", floor=1.0)
     tau = torch.randn(5, model.nv, generator=gen, dtype=torch.float64)
-    torch.testing.assert_close(sm.tau(qpos, sm.qfrc(q, tau)), tau, atol=1e-12, rtol=0)
+    assert_rel(sm.tau(qpos, sm.qfrc(q, tau)), tau, TOL_MAP, "state map round trip", floor=1.0)
     # float32 model and inputs against MuJoCo (float64)
     m32 = load_mjcf(xml, dtype=torch.float32)
     assert m32.dtype == torch.float32
@@ -217,9 +248,10 @@ def test_spherical_arm_vs_mujoco():
     model, mj = load_mjcf(ARM), _mj(ARM)
     sm = MujocoStateMap(model, mj)
     q, qd, qdd = _states(model, 50, 3)
-    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), _mj_inverse(mj, sm, q, qd, qdd))
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), _mj_inverse(mj, sm, q, qd, qdd), "arm tau vs mj_inverse")
     g = torch.tensor([0.0, 0.0, -9.81], dtype=torch.float64)
-    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), _mj_inverse(mj, sm, q, qd, qdd, g.numpy()))
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), _mj_inverse(mj, sm, q, qd, qdd, g.numpy()),
+               "arm tau vs mj_inverse")
 
 
 def test_spherical_arm_vs_pinocchio():
@@ -232,7 +264,7 @@ def test_spherical_arm_vs_pinocchio():
     for g in (np.zeros(3), np.array([0.3, -1.0, -9.81])):
         pm.gravity.linear = g
         tau = tc.inverse_dynamics(model, q, qd, qdd, gravity=torch.as_tensor(g))
-        fk = _fk(model, q)
+        fk = tc.forward_kinematics(model, q)
         ref = np.zeros((q.shape[0], 15))
         for k in range(q.shape[0]):
             qp, vp, ap = np.zeros(20), np.zeros(15), np.zeros(15)
@@ -248,9 +280,11 @@ def test_spherical_arm_vs_pinocchio():
                 j = pm.joints[pm.getJointId(name)]
                 ref[k, model.q_slice(name)] = t[j.idx_v:j.idx_v + 3]
             pin.framesForwardKinematics(pm, pd, qp)
-            np.testing.assert_allclose(fk.p[k, model.link("ee")].numpy(), pd.oMf[ee].translation, atol=1e-12)
-            np.testing.assert_allclose(fk.R[k, model.link("ee")].numpy(), pd.oMf[ee].rotation, atol=1e-12)
-        _check_tau(tau, torch.as_tensor(ref))
+            assert_rel(fk.p[k, model.link("ee")], pd.oMf[ee].translation, TOL_POSE, "arm ee position vs Pinocchio",
+                       floor=1.0)
+            assert_rel(fk.R[k, model.link("ee")], pd.oMf[ee].rotation, TOL_POSE, "arm ee rotation vs Pinocchio",
+                       floor=1.0)
+        _check_tau(tau, torch.as_tensor(ref), "arm tau vs pin.rnea")
 
 
 # ---------------------------------------------------------------------------------------------- details

@@ -26,7 +26,7 @@ N_STATES = 20
 RTOL64 = 3e-13
 RTOL32 = 1e-4
 RTOL_ROUNDED_MODEL = 1e-5
-RTOL_BATCH = 1e-13  # batched vs one-by-one calls (relative to max(1, scale)); measured: see the test
+RTOL_BATCH = 1e-14  # batched vs one-by-one calls, relative to max(1, scale): measured 0 (C++ kernels)
 
 
 assert_rel = O.assert_rel  # max |ours - ref| <= rtol * max |ref| (the quantity's scale over the states)

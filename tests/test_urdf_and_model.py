@@ -10,16 +10,11 @@ import torch
 import torch_cmtm as tc
 import oracles as O
 
-RTOL = 1e-10
+# relative to the quantity's scale over the states compared: ~100x above the worst error measured with
+# `pytest tests/test_urdf_and_model.py --oracle-errors` against Pinocchio (1.2e-15, the re-rooted Talos)
+RTOL = 2e-13
 
-
-def assert_rel(ours, ref, rtol, what):
-    ours = ours.detach().double().numpy() if isinstance(ours, torch.Tensor) else np.asarray(ours)
-    ref = np.asarray(ref, dtype=np.float64)
-    assert ours.shape == ref.shape, f"{what}: shape {ours.shape} vs {ref.shape}"
-    scale = max(float(np.abs(ref).max()), 1e-12)
-    err = float(np.abs(ours - ref).max())
-    assert err <= rtol * scale, f"{what}: max error {err:.3e} (scale {scale:.3e})"
+assert_rel = O.assert_rel  # max |ours - ref| <= rtol * max |ref| (the quantity's scale)
 
 
 def T(*xs):
@@ -122,7 +117,7 @@ def test_q_slice_and_v_slice():
     tp = pin.rnea(pm, pm.createData(), qp, vp, ap)
     for n in ("leg_left_4_joint", "arm_right_2_joint", "head_1_joint"):
         j = pm.joints[pm.getJointId(n)]
-        assert abs(tau[m.v_slice(n)][0] - tp[j.idx_v]) <= 1e-10 * np.abs(tp).max()
+        assert_rel(tau[m.v_slice(n)][0], tp[j.idx_v], RTOL, "torque by joint name", floor=np.abs(tp).max())
     with pytest.raises(KeyError, match="unknown joint 'nope'"):
         m.q_slice("nope")
     with pytest.raises(KeyError, match="unknown link 'nope'"):
@@ -258,7 +253,7 @@ def test_reroot_talos_at_left_sole_same_physics():
         fext[jfoot] = pd.oMi[jfoot].actInv(pin.Force(F))
         tp = pin.rnea(pm, pm.createData(), qp, vp, ap, fext)
         scale = np.abs(tp).max()
-        assert np.abs(tp[:6]).max() <= RTOL * scale, "pelvis wrench should vanish"
+        assert_rel(tp[:6], np.zeros(6), RTOL, "re-rooted pelvis wrench vanishes", floor=scale)
         assert_rel(tau[6:], tp[Pr][6:], RTOL, "re-rooted actuated torques")
         # our root wrench is that world wrench seen in the foot frame
         assert_rel(tau[:6], oMf.actInv(pin.Force(F)).vector, RTOL, "re-rooted base wrench")
