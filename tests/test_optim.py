@@ -32,10 +32,27 @@ def test_qp_active_linear_constraint_batched(solver):
 
 
 def test_al_multiplier_is_kkt():
-    x, fun, answer = _qp([[1.0, 1.0]])
-    res = augmented_lagrangian(fun, [x], batch_shape=(1,), tol=1e-10, max_outer=30, progress=False)
+    """min |x - a|^2 s.t. x1 + x2 <= 1: for a = (1, 1) the constraint is active, x* = (0.5, 0.5) and the KKT
+    condition 2 (x - a) + lam (1, 1) = 0 gives lam* = 1; for a = (0, 0.2) it is inactive, lam* = 0.
+    Measured at tol = 1e-10: |x - x*| 2.1e-10, |lam - lam*| 4.1e-10, stationarity 6.5e-13, complementary
+    slackness 4.2e-10 (asserted ~100x above)."""
+    x, fun, answer = _qp([[1.0, 1.0], [0.0, 0.2]])
+    res = augmented_lagrangian(fun, [x], batch_shape=(2,), tol=1e-10, max_outer=30, progress=False)
     assert res.converged.all()
-    # KKT for the active problem: 2 (x - a) + lam (1, 1) = 0 -> lam = 1
+    lam = res.multipliers["lin"]
+    assert lam.shape == (2, 1)
+    x_err = float((x.detach() - torch.tensor([[0.5, 0.5], [0.0, 0.2]], dtype=D)).abs().max())
+    lam_err = float((lam - torch.tensor([[1.0], [0.0]], dtype=D)).abs().max())
+    assert x_err < 2e-8, x_err
+    assert lam_err < 5e-8, lam_err
+    # stationarity of the Lagrangian and complementary slackness at the returned point
+    a = torch.tensor([[1.0, 1.0], [0.0, 0.2]], dtype=D)
+    grad_L = 2 * (x.detach() - a) + lam
+    assert float(grad_L.abs().max()) < 1e-10
+    assert float((lam[:, 0] * (x.detach().sum(-1) - 1.0)).abs().max()) < 5e-8
+    # the penalty method reports no multipliers
+    x2, fun2, _ = _qp([[1.0, 1.0]])
+    assert penalty_method(fun2, [x2], batch_shape=(1,), tol=1e-6, progress=False).multipliers == {}
 
 
 @pytest.mark.parametrize("solver", [penalty_method, augmented_lagrangian])

@@ -182,28 +182,32 @@ def test_rotation_rates_gradient_finite_at_zero():
     assert torch.isfinite(sp.free.grad).all()
 
 
-def test_gradcheck_bspline_joint_trajectory():
-    model = _arm(False)
-    sp = BSpline(model.nq, 7, degree=4, t_span=(0.0, 1.0))
+@pytest.mark.parametrize("free", [False, True])
+def test_gradcheck_joint_trajectory(free, gen):
+    """gradcheck of ``JointTrajectory`` itself: (q, qd, qdd) from a B-spline of rotation vectors (and a free
+    joint's position and rotation vector) w.r.t. every parameter of the curve (free control points and a
+    tied free start block), and the joint torques of those samples, through torch_cmtm's analytic backward
+    of inverse dynamics and the rotation-vector chain rule."""
+    model = _arm(free)
+    sp = BSpline(model.nq, 7, degree=4, t_span=(0.0, 1.0), start_zero_derivs=1, end=torch.zeros(model.nq),
+                 end_zero_derivs=1)
     jt = JointTrajectory(model, sp)
-    t = torch.linspace(0, 1, 5, dtype=D)
-    x0 = (torch.randn(sp.free.shape, dtype=D) * 0.7).requires_grad_(True)
+    names = [n for n, _ in jt.named_parameters()]
+    assert names == ["curve.start_free", "curve.free"]
+    params = tuple((torch.randn(p.shape, generator=gen, dtype=D) * 0.7).requires_grad_(True)
+                   for p in jt.parameters())
+    t = torch.linspace(0.05, 0.95, 5, dtype=D)
 
-    def f(x):
-        with torch.no_grad():
-            sp.free.copy_(x.detach())
-        c = sp.coefficients()
-        # rebuild with x so autograd sees it
-        full = torch.cat((c[:0], x), 0)
-        y = [Bk @ full for Bk in sp.basis(t, 2)]
-        from torch_cmtm.trajectory import _rot_rates
-        out = []
-        for s in (slice(0, 3), slice(4, 7)):
-            w, dw = _rot_rates(y[0][:, s], y[1][:, s], y[2][:, s])
-            out += [w, dw]
-        return torch.cat(out, -1)
+    def f(*xs):
+        q, qd, qdd = torch.func.functional_call(jt, dict(zip(names, xs)), (t,))
+        return q, qd, qdd, tc.inverse_dynamics(model, q, qd, qdd)
 
-    assert torch.autograd.gradcheck(f, (x0,), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(f, params, eps=1e-6, atol=1e-6)
+    # and the curve really moves the joints: all four outputs depend on every parameter
+    outs = f(*params)
+    for o in outs:
+        gs = torch.autograd.grad(o.square().sum(), params, retain_graph=True)
+        assert all(float(g.abs().max()) > 1e-3 for g in gs)
 
 
 def test_float32():

@@ -38,7 +38,9 @@ Fun = Callable[[], Tuple[Optional[torch.Tensor], Dict[str, torch.Tensor]]]
 class OptimResult:
     """Outcome per problem: ``cost`` and ``violation`` (*batch,), ``converged`` (*batch,) bool;
     ``violations`` name -> (*batch,) worst ``relu(g)``; ``history``: one dict per outer iteration with
-    ``cost``, ``violation`` (worst over groups), ``violations``, ``weight`` (*batch,) tensors and ``time``."""
+    ``cost``, ``violation`` (worst over groups), ``violations``, ``weight`` (*batch,) tensors and ``time``;
+    ``multipliers`` name -> (*batch, m) the Lagrange multiplier estimates ``lam >= 0`` of each constraint
+    group (augmented Lagrangian; empty for the penalty method)."""
     cost: Optional[torch.Tensor]
     violation: torch.Tensor
     violations: Dict[str, torch.Tensor]
@@ -47,6 +49,7 @@ class OptimResult:
     n_evals: int
     time: float
     history: List[dict] = field(default_factory=list)
+    multipliers: Dict[str, torch.Tensor] = field(default_factory=dict)
 
 
 def _params_list(params) -> List[torch.Tensor]:
@@ -150,7 +153,8 @@ def _run(fun: Fun, params, batch_shape, merit, update, state, tol, max_outer, in
     bar.close()
     return OptimResult(cost=None if cost is None else cost.detach(), violation=worst, violations=viols,
                        converged=worst <= tol, n_outer=n_outer, n_evals=n_evals[0],
-                       time=time.perf_counter() - t_start, history=history)
+                       time=time.perf_counter() - t_start, history=history,
+                       multipliers={k: v.detach().clone() for k, v in state.get("lam", {}).items()})
 
 
 def penalty_method(fun: Fun, params, batch_shape: Sequence[int] = (), weight0: float = 1.0, growth: float = 10.0,
