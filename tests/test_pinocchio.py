@@ -311,3 +311,20 @@ def test_fixed_base_com_by_hand():
             mt += link.inertial.mass
         assert abs(mt - m.total_mass) < 1e-12
         assert_rel(tc.center_of_mass(m, torch.as_tensor(q[i])), num / mt, RTOL64, "panda com by hand")
+
+
+def test_tolerance_catches_a_1e_9_inertia_error(case):
+    """The tolerances have teeth: the heaviest body's inertia scaled by 1 + 1e-9 (a model error the old
+    1e-10 tolerance let through on these robots) moves tau or the joint forces by more than RTOL64. A
+    throwaway mutation run (a sign flipped in the Coriolis term or in the VJP's coupling term, Coriolis or
+    one inertia scaled by 1 + 1e-9 / 1 + 1e-11) failed the oracle tests at these tolerances."""
+    m, ref = case["m"], case["ref"]
+    bad = m.to()
+    b = int(bad.M[:, 0, 0].argmax())
+    bad.M = bad.M.clone()
+    bad.M[b] = bad.M[b] * (1 + 1e-9)
+    args = (case["tq"], case["tqd"], case["tqdd"])
+    assert O.rel_error(tc.inverse_dynamics(m, *args), ref["tau"]) <= RTOL64
+    err_tau = O.rel_error(tc.inverse_dynamics(bad, *args), ref["tau"])
+    err_f = O.rel_error(tc.joint_forces(bad, *args).fj, ref["fj"])
+    assert max(err_tau, err_f) > 10 * RTOL64, (err_tau, err_f)
