@@ -1,9 +1,11 @@
-"""``torch.autograd.Function``s whose backward applies the analytic Jacobians (no graph through the recursions).
+"""``torch.autograd.Function`` subclasses whose backward applies the analytic Jacobians (no graph through the recursions).
 
 Two Functions cover every public quantity:
-  - :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
-    anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
-  - :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
+
+- :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
+  anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
+- :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
+
 Backward passes are the O(n) VJPs of :mod:`torch_cmtm.algorithms.derivatives`, in the local tangent
 coordinates of docs/conventions.md, then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
 Both support ``torch.func`` (``setup_context`` + ``generate_vmap_rule``) so ``jacrev``/``vmap`` work.

@@ -2,11 +2,12 @@
 
 A model is built from a *link graph* (links with inertia, joints with parent/child links, origin and
 axis: the URDF picture) by :class:`ModelBuilder`, which
-  - checks the graph (one root, no closed loops, known names),
-  - re-roots it at ``root_link`` if asked (revolute/prismatic joints on the path are reversed),
-  - adds a free joint for a floating base,
-  - merges links joined by fixed joints into one *body* (combined inertia; each link stays a frame),
-  - orders the bodies depth-first, so a parent always comes before its children.
+
+- checks the graph (one root, no closed loops, known names),
+- re-roots it at ``root_link`` if asked (revolute/prismatic joints on the path are reversed),
+- adds a free joint for a floating base,
+- merges links joined by fixed joints into one *body* (combined inertia; each link stays a frame),
+- orders the bodies depth-first, so a parent always comes before its children.
 
 Each body ``b`` has one joint to its parent body ``parent[b]`` (``-1``: the world); the pose of the body
 in its parent is ``A(p0[b], R0[b]) exp(K_b q_b)`` (Eq. 22's ``K``: the joint axes in the body frame).
@@ -23,7 +24,9 @@ import torch
 
 __all__ = ["FIXED", "REVOLUTE", "PRISMATIC", "SPHERICAL", "FREE", "JOINT_TYPES", "Model", "ModelBuilder"]
 
+#: Joint type codes, as stored in ``Model.jtype`` (one per body; ``TYPE_NAMES`` maps them to names).
 FIXED, REVOLUTE, PRISMATIC, SPHERICAL, FREE = 0, 1, 2, 3, 4
+#: The joint type names ``ModelBuilder.add_joint`` accepts (URDF and MJCF spellings), mapped to the codes.
 JOINT_TYPES = {"fixed": FIXED, "revolute": REVOLUTE, "continuous": REVOLUTE, "prismatic": PRISMATIC,
                "spherical": SPHERICAL, "ball": SPHERICAL, "free": FREE, "floating": FREE}
 TYPE_NAMES = {FIXED: "fixed", REVOLUTE: "revolute", PRISMATIC: "prismatic", SPHERICAL: "spherical", FREE: "free"}

@@ -5,8 +5,8 @@ by quasi-Newton method [10]") and an augmented-Lagrangian (Powell–Hestenes–R
 Problem interface (kept deliberately small)::
 
     fun() -> (cost, constraints)
-        cost: (*batch,) tensor, or None for a pure feasibility problem
-        constraints: dict name -> g (*batch, m) tensor, feasible iff g <= 0 (scale each group yourself,
+        cost: ``(*batch,)`` tensor, or None for a pure feasibility problem
+        constraints: dict name -> g ``(*batch, m)`` tensor, feasible iff g <= 0 (scale each group yourself,
                      e.g. g = |tau| / limit - 1, so that one tolerance fits all groups)
 
 ``params`` are the leaf tensors (or an ``nn.Module``) that ``fun`` reads; their leading dims must be
@@ -36,10 +36,10 @@ Fun = Callable[[], Tuple[Optional[torch.Tensor], Dict[str, torch.Tensor]]]
 
 @dataclass
 class OptimResult:
-    """Outcome per problem: ``cost`` and ``violation`` (*batch,), ``converged`` (*batch,) bool;
-    ``violations`` name -> (*batch,) worst ``relu(g)``; ``history``: one dict per outer iteration with
-    ``cost``, ``violation`` (worst over groups), ``violations``, ``weight`` (*batch,) tensors and ``time``;
-    ``multipliers`` name -> (*batch, m) the Lagrange multiplier estimates ``lam >= 0`` of each constraint
+    """Outcome per problem: ``cost`` and ``violation`` ``(*batch,)``, ``converged`` ``(*batch,)`` bool;
+    ``violations`` name -> ``(*batch,)`` worst ``relu(g)``; ``history``: one dict per outer iteration with
+    ``cost``, ``violation`` (worst over groups), ``violations``, ``weight`` ``(*batch,)`` tensors and ``time``;
+    ``multipliers`` name -> ``(*batch, m)`` the Lagrange multiplier estimates ``lam >= 0`` of each constraint
     group (augmented Lagrangian; empty for the penalty method)."""
     cost: Optional[torch.Tensor]
     violation: torch.Tensor
@@ -162,7 +162,7 @@ def penalty_method(fun: Fun, params, batch_shape: Sequence[int] = (), weight0: f
                    history_size: int = 20, progress: bool = True, callback=None) -> OptimResult:
     """Quadratic penalty method with L-BFGS inner solves and an increasing penalty schedule.
 
-    Minimises ``f + sum_c w_c sum relu(g_c)^2`` with per-problem, per-group weights ``w_c`` (*batch,)
+    Minimises ``f + sum_c w_c sum relu(g_c)^2`` with per-problem, per-group weights ``w_c`` ``(*batch,)``
     starting at ``weight0`` (a float, or a dict name -> float per constraint group) and multiplied by ``growth`` (capped at ``max_weight``) while group ``c`` of
     that problem is violated by more than ``tol``. Stops per problem when every ``g <= tol``.
     """
@@ -192,8 +192,8 @@ def augmented_lagrangian(fun: Fun, params, batch_shape: Sequence[int] = (), rho0
                          progress: bool = True, callback=None) -> OptimResult:
     """Augmented Lagrangian (PHR) for ``g <= 0`` with L-BFGS inner solves.
 
-    Per problem and group (``rho0``: a float or a dict name -> float): multipliers ``lam`` (*batch, m) from 0, ``lam <- relu(lam + rho g)`` after each
-    inner solve; ``rho`` (*batch,) multiplied by ``growth`` when the group's worst violation is not below
+    Per problem and group (``rho0``: a float or a dict name -> float): multipliers ``lam`` ``(*batch, m)`` from 0, ``lam <- relu(lam + rho g)`` after each
+    inner solve; ``rho`` ``(*batch,)`` multiplied by ``growth`` when the group's worst violation is not below
     ``shrink`` times the previous one. ``history[i]["weight"]`` holds ``rho``.
     """
     _check_initial(rho0, growth, "augmented_lagrangian", "rho0")

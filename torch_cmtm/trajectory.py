@@ -1,4 +1,4 @@
-"""Trajectory parameterisations ``q(a, t)`` (seed section 2.1) as ``torch.nn.Module``s.
+"""Trajectory parameterisations ``q(a, t)`` (seed section 2.1) as ``torch.nn.Module`` subclasses.
 
 The decision variables ``a`` are the module's parameters; evaluating the module at a tensor of times
 ``t`` (T,) gives the value and its exact time derivatives (orders 0..3) shaped ``(*batch, T, dim)``,
@@ -120,7 +120,7 @@ def bspline_basis(t: np.ndarray, knots: np.ndarray, degree: int, max_order: int 
 
 
 class _LinearCurve(nn.Module):
-    """Shared machinery: ``y^(k) = B^(k)(t) @ C`` with ``C`` (*batch, n, dim) the coefficient tensor."""
+    """Shared machinery: ``y^(k) = B^(k)(t) @ C`` with ``C`` ``(*batch, n, dim)`` the coefficient tensor."""
 
     def __init__(self, dim: int, t_span, batch_shape, who: str):
         super().__init__()
@@ -143,7 +143,7 @@ class _LinearCurve(nn.Module):
         return self._cache[key]
 
     def forward(self, t, order: int = 2):
-        """Values and derivatives ``(y, y_dot, ...)`` up to ``order`` (<= 3), each (*batch, T, dim)."""
+        """Values and derivatives ``(y, y_dot, ...)`` up to ``order`` (<= 3), each ``(*batch, T, dim)``."""
         order = _check_order(order, self._who)
         t = _check_times(t, self.t_span, self._who)
         C = self.coefficients()
@@ -156,11 +156,11 @@ class BSpline(_LinearCurve):
     Args:
       dim: size of each sample; n_ctrl: number of control points (> degree); degree: spline degree.
       t_span: (t0, t1), the clamped span; times outside it raise ValueError.
-      batch_shape: leading batch of independent curves (the parameters are (*batch, n_free, dim)).
-      start, end: fixed values (dim,) or (*batch, dim) at t0 / t1, or None (free).
+      batch_shape: leading batch of independent curves (the parameters are ``(*batch, n_free, dim)``).
+      start, end: fixed values (dim,) or ``(*batch, dim)`` at t0 / t1, or None (free).
       start_zero_derivs, end_zero_derivs: k >= 0 makes derivatives 1..k vanish at that end, by tying the
         first (last) k + 1 control points together (clamped spline: y^(j)(t0) depends on c_0..c_j only).
-      init: initial control points (n_ctrl, dim) or (*batch, n_ctrl, dim); the fixed ones are ignored.
+      init: initial control points (n_ctrl, dim) or ``(*batch, n_ctrl, dim)``; the fixed ones are ignored.
         Default: linear interpolation from start to end (zeros where neither is given).
     """
 
@@ -218,7 +218,7 @@ class BSpline(_LinearCurve):
         return bspline_basis(t, self.knots, self.degree, order)
 
     def coefficients(self) -> torch.Tensor:
-        """All control points (*batch, n_ctrl, dim), fixed and tied ones included."""
+        """All control points ``(*batch, n_ctrl, dim)``, fixed and tied ones included."""
         parts = []
         if self.n_start:
             c0 = self.start_value[..., None, :] if self._start_fixed else self.start_free
@@ -232,7 +232,7 @@ class BSpline(_LinearCurve):
 
     @torch.no_grad()
     def fit_(self, t, y) -> "BSpline":
-        """Least-squares fit of the free control points to samples ``y`` (*batch, T, dim) at times ``t``."""
+        """Least-squares fit of the free control points to samples ``y`` ``(*batch, T, dim)`` at times ``t``."""
         t = _check_times(t, self.t_span, "BSpline.fit_")
         y = torch.as_tensor(y, dtype=self.free.dtype)
         if y.shape[-2:] != (t.shape[0], self.dim):
@@ -251,7 +251,7 @@ class BSpline(_LinearCurve):
 
 class Fourier(_LinearCurve):
     """Finite Fourier series ``y(t) = a_0 + sum_k a_k cos(k w s) + b_k sin(k w s)``, ``s = t - t0``,
-    ``w = 2 pi / period`` (period defaults to the span length). Coefficients (*batch, 1 + 2 K, dim)."""
+    ``w = 2 pi / period`` (period defaults to the span length). Coefficients ``(*batch, 1 + 2 K, dim)``."""
 
     def __init__(self, dim: int, n_harmonics: int, t_span=(0.0, 1.0), period: Optional[float] = None,
                  batch_shape=(), init=None, dtype=torch.float64):
@@ -269,7 +269,7 @@ class Fourier(_LinearCurve):
         self.coef = nn.Parameter(init.expand(*self.batch_shape, n, dim).clone())
 
     def coefficients(self):
-        """The coefficients ``[a_0, a_1..a_K, b_1..b_K]`` (*batch, 1 + 2 K, dim) (the parameter ``coef``)."""
+        """The coefficients ``[a_0, a_1..a_K, b_1..b_K]`` ``(*batch, 1 + 2 K, dim)`` (the parameter ``coef``)."""
         return self.coef
 
     def _basis_np(self, t, order):
@@ -288,7 +288,7 @@ class Fourier(_LinearCurve):
 
 class Polynomial(_LinearCurve):
     """Polynomial ``y(t) = sum_k c_k s^k`` in normalised time ``s = (t - t0) / (t1 - t0)``, degree ``degree``.
-    Coefficients (*batch, degree + 1, dim)."""
+    Coefficients ``(*batch, degree + 1, dim)``."""
 
     def __init__(self, dim: int, degree: int, t_span=(0.0, 1.0), batch_shape=(), init=None, dtype=torch.float64):
         super().__init__(dim, t_span, batch_shape, "Polynomial")
@@ -301,7 +301,7 @@ class Polynomial(_LinearCurve):
         self.coef = nn.Parameter(init.expand(*self.batch_shape, degree + 1, dim).clone())
 
     def coefficients(self):
-        """The coefficients ``c_0..c_degree`` (*batch, degree + 1, dim) (the parameter ``coef``)."""
+        """The coefficients ``c_0..c_degree`` ``(*batch, degree + 1, dim)`` (the parameter ``coef``)."""
         return self.coef
 
     def _basis_np(self, t, order):
@@ -336,7 +336,7 @@ class JointTrajectory(nn.Module):
         self.curve = curve
 
     def forward(self, t):
-        """Returns ``(q, qd, qdd)``, each (*batch, T, nq)/(…, nv)."""
+        """Returns ``(q, qd, qdd)``, shaped ``(*batch, T, nq)``, ``(*batch, T, nv)``, ``(*batch, T, nv)``."""
         y, yd, ydd = self.curve(t, 2)
         m = self.model
         qd_parts, qdd_parts = [], []

@@ -1,21 +1,21 @@
 """Analytic Jacobians of the CMTM framework (seed section 2.3, Eqs. 24-35, and 3.2, Eqs. 36-42).
 
 Notation (body b, parent p(b), all in the body frame unless named ``world``):
-  ``B_b = (A_b^{p(b)})^-1`` the inverse relative transform, ``vj_b = K_b psi_b`` the joint twist,
-  ``vp_b = B_b v_p``, ``ap_b = B_b dv_p`` the parent's twist/acceleration seen in b (from the forward pass),
-  ``dx_b = [d alpha_b; d v_b; d dv_b]`` (Eq. 11), ``dchi_b = [dq_b; dpsi_b; dpsi_dot_b]`` (Eq. 21) with
-  ``dq`` the local (right) tangent of the conventions page (docs/conventions.md).
+``B_b = (A_b^{p(b)})^-1`` the inverse relative transform, ``vj_b = K_b psi_b`` the joint twist,
+``vp_b = B_b v_p``, ``ap_b = B_b dv_p`` the parent's twist/acceleration seen in b (from the forward pass),
+``dx_b = [d alpha_b; d v_b; d dv_b]`` (Eq. 11), ``dchi_b = [dq_b; dpsi_b; dpsi_dot_b]`` (Eq. 21) with
+``dq`` the local (right) tangent of the conventions page (docs/conventions.md).
 
 The paper's ``X^ = S_b^-1 X_b^{p(b)-1} S_p`` of Eq. (25) and ``J_(b,b) = S_b^-1 S(vj, aj) G_b`` of Eq. (27)
 are sparse; written out (derived here from Eqs. 10-13, and checked against the dense 18x18 products in the
-tests) they are
+tests) they are::
 
   X^_b:    d alpha_b = B d alpha_p,   d v_b = B d v_p,   d dv_b = B d dv_p - [vj .] B d v_p
   J_(b,b): d alpha_b = K dq,          d v_b = [vp .] K dq + K dpsi,
            d dv_b = ([ap .] - [vj .][vp .]) K dq + [vp .] K dpsi + K dpsi_dot.
 
 With ``H_b = [0, -D_b, M_b]`` (Eqs. 19-20; ``D = [(M v) ^.] + [v .]^T M``, docs/conventions.md) the recursion of
-Eq. (33) keeps the first block of ``H^`` zero and reads, for ``H^_b = [0, Dh_b, Mh_b]``,
+Eq. (33) keeps the first block of ``H^`` zero and reads, for ``H^_b = [0, Dh_b, Mh_b]``::
 
   Mh_b = M_b + sum_c B_c^T Mh_c B_c,    Dh_b = -D_b + sum_c B_c^T (Dh_c - Mh_c [vj_c .]) B_c     (Eq. 33)
 
