@@ -24,9 +24,10 @@ import torch
 __all__ = ["is_functorch_wrapped", "in_functorch_transform", "tensor_version"]
 
 
-def is_functorch_wrapped(t: torch.Tensor) -> bool:
-    """Whether ``t`` is a tensor wrapped by a ``torch.func`` transform (its values cannot be inspected)."""
-    return bool(torch._C._functorch.is_functorch_wrapped_tensor(t))
+#: ``is_functorch_wrapped(t) -> bool``: whether ``t`` is a tensor wrapped by a ``torch.func`` transform (its
+#: values cannot be inspected). The torch function itself, not a wrapper: it runs several times per call
+#: of every public function, where a Python wrapper would add a measurable ~0.15 us each.
+is_functorch_wrapped = torch._C._functorch.is_functorch_wrapped_tensor
 
 
 def in_functorch_transform() -> bool:
