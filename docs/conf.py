@@ -1,6 +1,7 @@
 """Sphinx configuration of the torch_cmtm documentation.
 
-Build (from the repository root, torch_cmtm installed or on PYTHONPATH)::
+Build from the repository root, with torch_cmtm importable (installed, as CI does, or
+``PYTHONPATH=<checkout>`` during development)::
 
     python -m sphinx -W --keep-going -b html docs docs/_build/html
 
@@ -19,16 +20,11 @@ import importlib.util
 import inspect
 import os
 import pkgutil
-import sys
 
+import torch_cmtm
 from sphinx.util import logging
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
-if os.environ.get("TORCH_CMTM_DOCS_FROM_CHECKOUT", "0") not in ("", "0"):  # opt-in, for a checkout
-    sys.path.insert(0, ROOT)  # without an installed torch_cmtm (CI installs it)
-
-import torch_cmtm  # noqa: E402
 
 project = "torch_cmtm"
 author = "the torch_cmtm developers"

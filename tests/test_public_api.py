@@ -85,10 +85,11 @@ def test_every_exported_name_has_docstrings():
 
 
 def test_package_all_and_subpackages():
-    for sub in ("costs", "optim", "trajectory", "algorithms", "loaders", "spatial", "so3"):
-        code = f"import torch_cmtm as tc; m = tc.{sub}; print(m.__name__)"
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=_env())
-        assert out.stdout.strip() == f"torch_cmtm.{sub}"
+    subs = ("costs", "optim", "trajectory", "algorithms", "loaders", "spatial", "so3")
+    # in a fresh interpreter: attributes right after `import torch_cmtm`, nothing else imported first
+    code = "import torch_cmtm as tc; print(' '.join(getattr(tc, s).__name__ for s in %r))" % (subs,)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=_env())
+    assert out.stdout.split() == [f"torch_cmtm.{s}" for s in subs]
     for name in tc.__all__:
         assert hasattr(tc, name), name
     for name in ("forward_kinematics", "inverse_dynamics", "load_urdf", "ModelBuilder", "show_config",
