@@ -7,7 +7,7 @@ and stops at [1 0 0] (t = 2 s) with zero joint velocities and accelerations. Six
 obstacles (four cylinders, diameter 0.1 m, length 0.4 m, centre lines forming a 0.4 m square) sit at
 0.4 m and 0.8 m along x, y and z. Constraints: |tau| < 0.1 Nm on the base joint, < 20 Nm on the
 others; every joint centre 2..5 at least 0.15 m from every cylinder's centre line; joint centres
-pairwise at least 0.1 m apart (DESIGN.md's reading of the paper).
+pairwise at least 0.1 m apart (constraints on the joint centres only, as the paper states them).
 
 How this differs from the paper, honestly. The paper parameterises all five joints by B-splines of
 rotation vectors and penalises the base torque. Here only the *shape* (joints 2..5, 12 rotation-vector
@@ -22,7 +22,7 @@ motion with the base held. With no gravity the base torque is the rate of change
 momentum about the origin (checked in the tests), so tau_base = 0 by construction and the 0.1 Nm
 constraint holds with a wide margin; what is left to the optimiser is the geometry and the via points,
 i.e. choosing shape loops whose zero-momentum holonomy turns the arm z -> y -> x, like a falling cat
-(DESIGN.md: the arm cannot simply swing - its angular momentum must stay ~0 - and no 0.2 m link can
+(the arm cannot simply swing - its angular momentum must stay ~0 - and no 0.2 m link can
 cross a hoop's centre line, so the joints slide out through the holes, fold, and the folded arm
 reorients by shape changes). The full-coordinate formulation with a penalised base torque stalled at
 0.46 Nm here. The base orientation R_1 is integrated from psi_1 by the 4th-order (two-point Gauss)
@@ -48,14 +48,12 @@ import time
 import numpy as np
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
+import torch_cmtm as tc
+from torch_cmtm import so3
+from torch_cmtm.optim import augmented_lagrangian, penalty_method
+from torch_cmtm.trajectory import BSpline
 
-import torch_cmtm as tc  # noqa: E402
-from torch_cmtm import so3  # noqa: E402
-from torch_cmtm.optim import augmented_lagrangian, penalty_method  # noqa: E402
-from torch_cmtm.trajectory import BSpline  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 MJCF_PATH = os.path.join(ROOT, "models", "spherical_arm.xml")
 SHAPE_PATH = os.path.join(ROOT, "examples", "data", "spherical_arm_shape.pt")
@@ -549,8 +547,16 @@ def main(argv=None):
     ap.add_argument("--no-mujoco", action="store_true")
     ap.add_argument("--no-progress", action="store_true", help="do not print the outer iterations")
     ap.add_argument("--strict", action="store_true", help="exit 1 if a constraint is not met")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch intra-op threads for the run (torch.set_num_threads, process-wide; default 1, "
+                         "as the timings in README.md)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)
+    if args.threads < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
+    if torch.get_num_threads() != args.threads:
+        print(f"torch.set_num_threads({args.threads}): the process-wide torch thread count, was "
+              f"{torch.get_num_threads()} (--threads to change)")
+        torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     verbose = not args.no_progress
     if args.quick and args.init_shape is None:

@@ -2,22 +2,64 @@
 from __future__ import annotations
 
 import os
+import site
 
 import numpy as np
+import pinocchio as pin
 import torch
 
 import torch_cmtm as tc
 
+# worst relative error seen per comparison label (see assert_rel); ``pytest --oracle-errors`` prints them,
+# which is how the tolerances of the oracle tests were chosen (about 100x above the measured worst)
+MEASURED: dict = {}
+
+
+def _np(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().double().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def rel_error(ours, ref, floor: float = 0.0) -> float:
+    """``max |ours - ref| / max(max |ref|, floor)``: the error relative to the quantity's scale over all
+    the states compared (``floor`` keeps near-zero quantities from dividing by ~0)."""
+    a, b = _np(ours), _np(ref)
+    assert a.shape == b.shape, f"shape {a.shape} vs {b.shape}"
+    if b.size == 0:
+        return 0.0
+    scale = max(float(np.abs(b).max()), floor, 1e-300)
+    return float(np.abs(a - b).max()) / scale
+
+
+def record(what: str, err: float) -> float:
+    """Remember the worst ``err`` seen for the comparison ``what`` (printed by ``--oracle-errors``)."""
+    key = what.split(": ")[0]
+    MEASURED[key] = max(MEASURED.get(key, 0.0), err)
+    return err
+
+
+def assert_rel(ours, ref, rtol: float, what: str, floor: float = 1e-12) -> None:
+    """``max |ours - ref| <= rtol * max(max |ref|, floor)``, recorded under the label ``what``."""
+    a, b = _np(ours), _np(ref)
+    assert a.shape == b.shape, f"{what}: shape {a.shape} vs {b.shape}"
+    err = record(what, rel_error(a, b, floor))
+    assert err <= rtol, f"{what}: relative error {err:.3e} > {rtol:.1e} (scale {np.abs(b).max() if b.size else 0:.3e})"
+
 
 def erd_path(rel: str) -> str:
-    import pinocchio  # noqa: F401  (cmeel prefix lives beside it)
-    import site
+    """Path of ``rel`` in example-robot-data's ``robots`` folder (the cmeel prefix beside Pinocchio).
 
+    Raises FileNotFoundError when example-robot-data is not installed: it is a test requirement
+    (requirements-test.txt), never skipped.
+    """
     for sp in site.getsitepackages() + [site.getusersitepackages()]:
         p = os.path.join(sp, "cmeel.prefix", "share", "example-robot-data", "robots", rel)
         if os.path.exists(p):
             return p
-    raise FileNotFoundError(rel)
+    raise FileNotFoundError(f"example-robot-data file {rel!r} not found under cmeel.prefix/share/example-robot-data/"
+                            "robots in site-packages: install the test requirements (pip install -r "
+                            "requirements-test.txt)")
 
 
 ROBOTS = {
@@ -29,8 +71,6 @@ ROBOTS = {
 
 def load_pair(name: str):
     """(torch_cmtm model, pinocchio model) for one of ROBOTS."""
-    import pinocchio as pin
-
     rel, fb = ROBOTS[name]
     path = erd_path(rel)
     m = tc.load_urdf(path, floating_base=fb)
@@ -40,8 +80,6 @@ def load_pair(name: str):
 
 def to_pin(model: "tc.Model", pm, q, qd=None, qdd=None):
     """Map our (q, qd, qdd) (numpy, 1 state) to Pinocchio's by joint name (quaternions for free joints)."""
-    import pinocchio as pin
-
     qp = pin.neutral(pm)
     vp = np.zeros(pm.nv)
     ap = np.zeros(pm.nv)
@@ -114,8 +152,6 @@ def _rand_rotvec(rng, n):
 def pin_com_with_universe(pm, pd, qp, vp=None, ap=None):
     """Pinocchio CoM (position, velocity, acceleration) including the mass merged into the universe
     (``pm.inertias[0]``, e.g. a fixed base's root link), which ``pin.centerOfMass`` leaves out."""
-    import pinocchio as pin
-
     vp = np.zeros(pm.nv) if vp is None else vp
     ap = np.zeros(pm.nv) if ap is None else ap
     pin.centerOfMass(pm, pd, qp, vp, ap)
@@ -131,8 +167,6 @@ def pin_external_wrench(pm, pd):
     """F_ex in the world frame about the origin from a finished ``pin.rnea``: the wrench of every joint
     attached to the universe, mapped to the world (``liMi.act(f)``), plus the universe's own inertial
     force under gravity (the mass merged into it). Independent of our recursion."""
-    import pinocchio as pin
-
     F = np.zeros(6)
     for j in range(1, pm.njoints):
         if pm.parents[j] == 0:
@@ -143,5 +177,5 @@ def pin_external_wrench(pm, pd):
 
 
 def zmp_np(F: np.ndarray, h: float = 0.0) -> np.ndarray:
-    """DESIGN.md: ZMP on z = h from F_ex = [f; n] (world, about the origin)."""
+    """ZMP on z = h from F_ex = [f; n] (world, about the origin), as docs/conventions.md defines it."""
     return np.array([-(F[4] - h * F[0]) / F[2], (F[3] + h * F[1]) / F[2]])

@@ -1,6 +1,6 @@
 """The C++ extension ``torch_cmtm._C`` against the pure-torch reference (and Pinocchio for torques).
 
-Every C++ function must give the reference's numbers to 1e-12 (float64) / ~1e-5 (float32) relative to
+Every C++ function must give the reference's numbers to 3e-13 (float64) / 1e-5 (float32) relative to
 the output's magnitude, for any batch shape, non-contiguous inputs and thread count, and bad input must
 raise a Python error. The extension must have loaded: a broken build cannot hide behind the fallback.
 """
@@ -17,11 +17,16 @@ from torch_cmtm import _cpp
 from torch_cmtm.algorithms import dynamics as dyn
 from torch_cmtm.algorithms import kinematics as kin
 
-from oracles import load_pair, to_pin
+from oracles import ROBOTS, erd_path, load_pair, record, rel_error, to_pin
+from oracles import random_state as random_state_np
 
 torch.set_num_threads(1)
 
-TOL = {torch.float64: 1e-12, torch.float32: 1e-5}
+# relative to 1 + max |reference|; measured (`pytest tests/test_cpp.py --oracle-errors`, AVX2 build): float64
+# 2.5e-15 (mass matrix; every other output <= 7.8e-16), float32 1.5e-6 (mass matrix; others <= 3.5e-7);
+# Pinocchio's rnea 1.5e-16. float64 is set ~100x above; float32 stays at the 1e-5 it had (6x margin).
+TOL = {torch.float64: 3e-13, torch.float32: 1e-5}
+TOL_PIN = 3e-13
 FORCED = os.environ.get("TORCH_CMTM_FORCE_TORCH", "0") not in ("", "0")
 
 
@@ -40,23 +45,27 @@ def test_portable_and_avx2_builds_agree():
         pytest.skip("the AVX2 build is not used on this CPU")
     import subprocess
     import sys
-    code = ("import torch, sys; sys.path.insert(0, 'tests'); import torch_cmtm as tc; "
-            "from torch_cmtm import _cpp; from oracles import load_pair, random_state; "
-            "m, _ = load_pair('talos'); q, qd, qdd = (torch.tensor(x) for x in random_state(m, 8, seed=1)); "
+    # the same Talos states in both processes (saved by this one), results saved by the children
+    m, _ = load_pair("talos")
+    states = tuple(torch.tensor(x) for x in random_state_np(m, 8, seed=1))
+    code = ("import sys, torch, torch_cmtm as tc; from torch_cmtm import _cpp; "
+            "m = tc.load_urdf(sys.argv[2], floating_base=True); q, qd, qdd = torch.load(sys.argv[3]); "
             "torch.save((_cpp.variant(), tc.inverse_dynamics(m, q, qd, qdd), "
             "tc.inverse_dynamics_jacobians(m, q, qd, qdd)[0]), sys.argv[1])")
     import tempfile
     with tempfile.TemporaryDirectory() as d:
+        inputs = os.path.join(d, "states.pt")
+        torch.save(states, inputs)
         outs = []
         for cap in ("", "default"):
             env = dict(os.environ, ATEN_CPU_CAPABILITY=cap) if cap else dict(os.environ)
             path = os.path.join(d, f"out{cap}.pt")
-            subprocess.run([sys.executable, "-c", code, path], check=True, env=env,
-                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            subprocess.run([sys.executable, "-c", code, path, erd_path(ROBOTS["talos"][0]), inputs], check=True,
+                           env=env, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
             outs.append(torch.load(path))
     assert [o[0] for o in outs] == ["avx2", "portable"]
     for a, b in zip(outs[0][1:], outs[1][1:]):
-        assert torch.allclose(a, b, rtol=1e-12, atol=1e-9)
+        assert record("AVX2 vs portable build", rel_error(a, b, floor=1.0)) <= TOL[torch.float64]
 
 
 # ---- models -------------------------------------------------------------------------------------------
@@ -127,6 +136,7 @@ def assert_close(got, want, tol, what=""):
     assert got.dtype == want.dtype, f"{what}: dtype {got.dtype} != {want.dtype}"
     err = float((got - want).abs().max()) if want.numel() else 0.0
     scale = 1.0 + (float(want.abs().max()) if want.numel() else 0.0)
+    record(f"C++ vs reference {what} [{str(want.dtype).split('.')[-1]}]", err / scale)
     assert err <= tol * scale, f"{what}: max error {err:.3g} > {tol:.1g} * {scale:.3g}"
 
 
@@ -202,21 +212,21 @@ def test_non_unit_revolute_axis():
     q, qd, qdd, ba = random_state(m, (3,), torch.float64, seed=5)
     bs, _ = _cpp.forward(m, q, qd, qdd, ba, False)
     for i, (x, y) in enumerate(zip(bs, kin.body_states(m, q, qd, qdd, ba))):
-        assert_close(x, y, 1e-12, f"states[{i}]")
+        assert_close(x, y, TOL[torch.float64], f"states[{i}]")
 
 
-def test_base_acc_forms():
+def test_base_acc_forms(gen):
     """(6,), an expanded (..., 6) view (gravity), and a per-sample (..., 6) base acceleration."""
     m = get_model("talos")
     q, qd, qdd, _ = random_state(m, (2, 3), torch.float64, seed=6)
     g = torch.tensor([0.0, 0.0, 9.81, 0.0, 0.0, 0.0], dtype=torch.float64)
-    per = torch.randn(2, 3, 6, dtype=torch.float64)
-    row = torch.randn(3, 6, dtype=torch.float64)  # broadcasts over the leading batch dim
+    per = torch.randn(2, 3, 6, generator=gen, dtype=torch.float64)
+    row = torch.randn(3, 6, generator=gen, dtype=torch.float64)  # broadcasts over the leading batch dim
     for ba in (g, g.expand(2, 3, 6), per, row):
         want = ref_rnea(m, q, qd, qdd, ba.expand(2, 3, 6))
-        assert_close(_cpp.rnea(m, q, qd, qdd, ba), want, 1e-12, "tau")
+        assert_close(_cpp.rnea(m, q, qd, qdd, ba), want, TOL[torch.float64], "tau")
         assert_close(_cpp.external_wrench(m, q, qd, qdd, ba), ref_wrench(m, q, qd, qdd, ba.expand(2, 3, 6)),
-                     1e-12, "F")
+                     TOL[torch.float64], "F")
 
 
 def test_non_contiguous_inputs():
@@ -228,7 +238,7 @@ def test_non_contiguous_inputs():
     ba = torch.randn(6, 12, generator=g, dtype=torch.float64)[:, ::2]
     assert not (q.is_contiguous() or qd.is_contiguous() or qdd.is_contiguous() or ba.is_contiguous())
     qc, qdc, qddc, bac = (x.contiguous() for x in (q, qd, qdd, ba))
-    compare(all_outputs(m, q, qd, qdd, ba, _cpp), all_outputs(m, qc, qdc, qddc, bac, None), 1e-12)
+    compare(all_outputs(m, q, qd, qdd, ba, _cpp), all_outputs(m, qc, qdc, qddc, bac, None), TOL[torch.float64])
 
 
 def test_threads_identical():
@@ -263,11 +273,11 @@ def test_rnea_matches_pinocchio():
     for i in range(3):
         qp, vp, ap = to_pin(m, pm, q[i].numpy(), qd[i].numpy(), qdd[i].numpy())
         want = pin.rnea(pm, pd, qp, vp, ap)[P]
-        assert np.abs(tau[i] - want).max() <= 1e-10 * (1 + np.abs(want).max())
+        assert record("C++ rnea vs pin.rnea", np.abs(tau[i] - want).max() / (1 + np.abs(want).max())) <= TOL_PIN
         H = _cpp.mass_matrix(m, q[i]).numpy()
         Hp = pin.crba(pm, pd, qp)
         Hp = np.triu(Hp) + np.triu(Hp, 1).T
-        assert np.abs(H - Hp[np.ix_(P, P)]).max() <= 1e-10 * (1 + np.abs(Hp).max())
+        assert record("C++ crba vs pin.crba", np.abs(H - Hp[np.ix_(P, P)]).max() / (1 + np.abs(Hp).max())) <= TOL_PIN
 
 
 # ---- bad input -----------------------------------------------------------------------------------------
@@ -342,7 +352,7 @@ def test_model_cache_and_inertia_check():
         _cpp.flat_model(bad)
 
 
-def test_cpu_calls_take_the_cpp_path(monkeypatch):
+def test_cpu_calls_take_the_cpp_path(monkeypatch, gen):
     """Public functions on CPU tensors go through the C++ kernels (a broken build cannot hide behind the
     pure-torch fallback): make the torch recursion raise and call everything once."""
     if FORCED:
@@ -351,7 +361,7 @@ def test_cpu_calls_take_the_cpp_path(monkeypatch):
     from torch_cmtm.algorithms import kinematics
 
     m, _ = load_pair("talos")
-    q, qd, qdd = (torch.randn(4, m.nv, dtype=torch.float64) * 0.3 for _ in range(3))
+    q, qd, qdd = (torch.randn(4, m.nv, generator=gen, dtype=torch.float64) * 0.3 for _ in range(3))
     assert backend.uses_cpp(q)
 
     def boom(*a, **k):

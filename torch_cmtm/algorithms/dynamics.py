@@ -1,7 +1,7 @@
 """Inverse dynamics on top of the CMTM forward pass (pure torch reference).
 
 - link inertial forces ``f_b = M_b dv_b - [v_b .]^T M_b v_b`` (Eq. 18), gravity entering as the base
-  acceleration ``-g`` (DESIGN.md);
+  acceleration ``-g`` (the conventions page, docs/conventions.md);
 - joint constraint forces ``f_b^{p(b)} = f_b + sum_{c in C(b)} A_c^{b -T} f_c^{b}`` (the force balance
   behind Eq. 31), torques ``tau_b = K_b^T f_b^{p(b)}`` (Eq. 36);
 - the external wrench ``F_ex = f_W^{p(W)}`` (Eq. 39) in world coordinates about the origin, ZMP (Eq. 40
@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import torch
 
+from .._compat import is_functorch_wrapped
 from ..model import Model
 from ..spatial import cross_force_dual, transform_force
 from .kinematics import BodyStates
@@ -22,11 +23,14 @@ __all__ = ["Forces", "body_forces", "external_wrench_from", "zmp_from_wrench", "
 
 
 class Forces(NamedTuple):
+    """Per-body forces ``[force; moment]`` in the body frame, about the body origin."""
+
     f: torch.Tensor   # (..., nb, 6) inertial force of each body (Eq. 18), body frame
     fj: torch.Tensor  # (..., nb, 6) joint constraint force f_b^{p(b)} (Eq. 31), body frame
 
 
 def body_forces(model: Model, bs: BodyStates) -> Forces:
+    """Inertial forces ``f_b`` (Eq. 18) and joint constraint forces ``f_b^{p(b)}`` (Eq. 31) of every body."""
     Mv = (model.M @ bs.v[..., None])[..., 0]
     f = (model.M @ bs.a[..., None])[..., 0] - cross_force_dual(bs.v, Mv)  # Eq. (18)
     fjs = list(f.unbind(-2))
@@ -60,7 +64,7 @@ def external_wrench_from(model: Model, bs: BodyStates, fj: torch.Tensor) -> torc
 def zmp_from_wrench(F: torch.Tensor, plane_height=0.0, eps: float = 1e-9) -> torch.Tensor:
     """Eq. (40) on the plane z = h: ``x = -(n_y - h f_x)/f_z``, ``y = (n_x + h f_y)/f_z``."""
     fz = F[..., 2]
-    if not torch._C._functorch.is_functorch_wrapped_tensor(fz) and bool((fz.abs() <= eps).any()):
+    if not is_functorch_wrapped(fz) and bool((fz.abs() <= eps).any()):
         raise ValueError("zmp: the vertical component of the external wrench is (close to) zero "
                          f"(min |f_z| = {float(fz.abs().min()):.3g} N): the ZMP is undefined "
                          "(no gravity, or a free fall?)")
