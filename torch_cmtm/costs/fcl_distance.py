@@ -1,4 +1,4 @@
-"""Distances through python-fcl as ``torch.autograd.Function``s: spheres to obstacles
+"""Distances through python-fcl as ``torch.autograd.Function`` classes: spheres to obstacles
 (:func:`fcl_signed_distance`) and pairs of shapes fixed in links (:func:`fcl_pair_distance`, below).
 
 Forward: for every sphere (centre ``c``, radius ``r``) and obstacle, ``fcl.distance`` with nearest points.

@@ -31,6 +31,8 @@ from .points import safe_norm
 __all__ = ["ShapePairs", "CLOSED_FORM_PAIRS"]
 
 _RANK = {"sphere": 0, "capsule": 1, "box": 2, "cylinder": 3, "mesh": 4, "halfspace": 5}
+#: Shape-kind pairs ``(kind_a, kind_b)`` (in rank order) with an exact closed-form distance in torch;
+#: every other pair goes through python-fcl.
 CLOSED_FORM_PAIRS = {("sphere", "sphere"), ("sphere", "capsule"), ("sphere", "box"), ("sphere", "cylinder"),
                      ("sphere", "halfspace"), ("capsule", "capsule"), ("capsule", "box"),
                      ("capsule", "halfspace"), ("box", "halfspace"), ("cylinder", "halfspace"),
