@@ -5,6 +5,7 @@
 //
 //   ints  (int64):  [nb, nv, nl, parent[nb], jtype[nb], q_start[nb], nqj[nb], link_body[nl]]
 //   reals (model dtype): per body  R0 (3x3 row-major) | p0 (3) | axis (3) | M (6x6 row-major, Eq. 16)
+//                        (axis: the unit joint axis; a planar joint's plane normal n)
 //                        then per link  link_R (3x3) | link_p (3)
 //
 // Bodies are in depth-first order (parent[b] < b), exactly as in torch_cmtm.model.Model. The relative
@@ -20,7 +21,10 @@
 
 namespace tcm {
 
-enum JointType : int64_t { FIXED = 0, REVOLUTE = 1, PRISMATIC = 2, SPHERICAL = 3, FREE = 4 };
+// torch_cmtm.model's joint types. Adding one: joint_nq below, joint_transform / K_times / KT_times in
+// recursion.h and coordinate_grad_kernel in vjp.cpp (the only per-type switches of the kernels).
+enum JointType : int64_t { FIXED = 0, REVOLUTE = 1, PRISMATIC = 2, SPHERICAL = 3, FREE = 4, PLANAR = 5 };
+constexpr int64_t kLastJointType = PLANAR;
 
 constexpr int64_t kHeader = 3;       // nb, nv, nl
 constexpr int64_t kBodyReals = 51;   // R0 9 + p0 3 + axis 3 + M 36
@@ -29,7 +33,7 @@ constexpr int64_t kLinkReals = 12;   // R 9 + p 3
 inline int64_t joint_nq(int64_t t) {
   switch (t) {
     case REVOLUTE: case PRISMATIC: return 1;
-    case SPHERICAL: return 3;
+    case SPHERICAL: case PLANAR: return 3;
     case FREE: return 6;
     default: return 0;
   }
@@ -81,7 +85,7 @@ inline void check_flat_model(const at::Tensor& ints, const at::Tensor& reals) {
   for (int64_t b = 0; b < nb; ++b) {
     TORCH_CHECK(parent[b] >= -1 && parent[b] < b, "torch_cmtm._C: body ", b, " has parent ", parent[b],
                 " (bodies must be in depth-first order, parent < child)");
-    TORCH_CHECK(jtype[b] >= FIXED && jtype[b] <= FREE, "torch_cmtm._C: body ", b, " has unknown joint type ",
+    TORCH_CHECK(jtype[b] >= FIXED && jtype[b] <= kLastJointType, "torch_cmtm._C: body ", b, " has unknown joint type ",
                 jtype[b]);
     TORCH_CHECK(nqj[b] == joint_nq(jtype[b]), "torch_cmtm._C: body ", b, " has nqj=", nqj[b],
                 " but joint type ", jtype[b], " needs ", joint_nq(jtype[b]));

@@ -11,6 +11,33 @@
 
 namespace tcm {
 
+// In-plane axes (u1, u2) of a planar joint with unit normal n (torch_cmtm.model.planar_basis):
+// u1 = e_y x n normalised, or n x e_z when n is within ~25 degrees of +-e_y; u2 = n x u1.
+template <typename T>
+inline void planar_basis(const T* n, T* u1, T* u2) {
+  T a[3] = {n[2], T(0), -n[0]};
+  T a2 = a[0] * a[0] + a[2] * a[2];
+  if (a2 < T(0.19)) {
+    a[0] = n[1]; a[1] = -n[0]; a[2] = T(0);
+    a2 = a[0] * a[0] + a[1] * a[1];
+  }
+  const T inv = T(1) / std::sqrt(a2);
+  for (int i = 0; i < 3; ++i) u1[i] = a[i] * inv;
+  sm::cross(n, u1, u2);
+}
+
+// E = exp(q [axis x]): the closed form for a unit axis (the builder's), general Rodrigues otherwise.
+template <typename T>
+inline void exp_about_axis(const T* ax, T q, T* E) {
+  const T n2 = sm::dot3(ax, ax);
+  if (std::abs(n2 - T(1)) <= T(8) * std::numeric_limits<T>::epsilon()) {
+    sm::so3_exp_axis(ax, q, E);
+  } else {
+    T r[3] = {q * ax[0], q * ax[1], q * ax[2]};
+    sm::so3_exp(r, E);
+  }
+}
+
 // Relative pose A(p0, R0) exp(K_b q_b) of body b in its parent (kinematics.joint_transform).
 template <typename T>
 inline void joint_transform(const FlatModel<T>& m, int64_t b, const T* qb, T* Rr, T* pr) {
@@ -18,13 +45,7 @@ inline void joint_transform(const FlatModel<T>& m, int64_t b, const T* qb, T* Rr
   switch (m.jtype[b]) {
     case REVOLUTE: {
       T E[9];
-      const T n2 = sm::dot3(ax, ax);
-      if (std::abs(n2 - T(1)) <= T(8) * std::numeric_limits<T>::epsilon()) {  // unit axis (the builder's)
-        sm::so3_exp_axis(ax, qb[0], E);
-      } else {
-        T r[3] = {qb[0] * ax[0], qb[0] * ax[1], qb[0] * ax[2]};
-        sm::so3_exp(r, E);
-      }
+      exp_about_axis(ax, qb[0], E);
       sm::mm3(R0, E, Rr);
       sm::copy3(p0, pr);
       break;
@@ -49,6 +70,16 @@ inline void joint_transform(const FlatModel<T>& m, int64_t b, const T* qb, T* Rr
       sm::mm3(R0, E, Rr);
       sm::mv3(R0, qb, Rp);
       for (int i = 0; i < 3; ++i) pr[i] = p0[i] + Rp[i];
+      break;
+    }
+    case PLANAR: {  // p = x u1 + y u2, R = exp(theta n) in the joint frame
+      T E[9], u1[3], u2[3], d[3], Rd[3];
+      planar_basis(ax, u1, u2);
+      exp_about_axis(ax, qb[2], E);
+      sm::mm3(R0, E, Rr);
+      for (int i = 0; i < 3; ++i) d[i] = qb[0] * u1[i] + qb[1] * u2[i];
+      sm::mv3(R0, d, Rd);
+      for (int i = 0; i < 3; ++i) pr[i] = p0[i] + Rd[i];
       break;
     }
     default:
@@ -77,6 +108,15 @@ inline void K_times(const FlatModel<T>& m, int64_t b, const T* x, T* o) {
     case FREE:
       sm::copy6(x, o);
       break;
+    case PLANAR: {  // K = [u1 u2 0; 0 0 n]
+      T u1[3], u2[3];
+      planar_basis(ax, u1, u2);
+      for (int i = 0; i < 3; ++i) {
+        o[i] = x[0] * u1[i] + x[1] * u2[i];
+        o[3 + i] = x[2] * ax[i];
+      }
+      break;
+    }
     default:
       sm::zero6(o);
   }
@@ -91,6 +131,14 @@ inline void KT_times(const FlatModel<T>& m, int64_t b, const T* h, T* o) {
     case PRISMATIC: o[0] = sm::dot3(h, ax); break;
     case SPHERICAL: sm::copy3(h + 3, o); break;
     case FREE: sm::copy6(h, o); break;
+    case PLANAR: {
+      T u1[3], u2[3];
+      planar_basis(ax, u1, u2);
+      o[0] = sm::dot3(h, u1);
+      o[1] = sm::dot3(h, u2);
+      o[2] = sm::dot3(h + 3, ax);
+      break;
+    }
     default: break;
   }
 }

@@ -191,6 +191,10 @@ void coordinate_grad_kernel(const FlatModel<T>& m, int64_t N, const T* q, const 
           rot_coeffs(r, a, bb, c);
           rodrigues_apply(r, a, bb, gn + s, on + s);
           rodrigues_apply(r, bb, c, gn + s + 3, on + s + 3);
+        } else if (m.jtype[b] == PLANAR) {  // g_xy = R2(theta) g_lin (autograd.tangent_to_coordinate_grad)
+          const T co = std::cos(qn[s + 2]), si = std::sin(qn[s + 2]);
+          on[s] = co * gn[s] - si * gn[s + 1];
+          on[s + 1] = si * gn[s] + co * gn[s + 1];
         }
       }
     }

@@ -311,7 +311,7 @@ def test_error_two_roots():
         tc.load_urdf(xml)
 
 
-@pytest.mark.parametrize("jtype", ["planar", "screw"])
+@pytest.mark.parametrize("jtype", ["screw", "universal"])
 def test_error_unknown_joint_type(jtype):
     xml = _urdf(L.format("a") + L.format("b") + J.format("jx", jtype, "a", "b"))
     with pytest.raises(tc.ModelError, match=rf"joint 'jx' has unknown type '{jtype}'"):

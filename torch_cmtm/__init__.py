@@ -1,7 +1,7 @@
 """torch_cmtm: differentiable robot kinematics and dynamics with the comprehensive motion
 transformation matrix (CMTM) of Ayusawa & Yoshida."""
 from . import so3, spatial
-from .model import FIXED, FREE, PRISMATIC, REVOLUTE, SPHERICAL, Model, ModelBuilder, ModelError
+from .model import FIXED, FREE, PLANAR, PRISMATIC, REVOLUTE, SPHERICAL, Model, ModelBuilder, ModelError
 from .loaders import MujocoStateMap, load_mjcf, load_urdf
 from .api import (FKResult, bias_forces, center_of_mass, external_wrench, forward_kinematics,
                   inverse_dynamics, joint_forces, mass_matrix, zmp)

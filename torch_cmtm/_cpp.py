@@ -9,12 +9,14 @@ for the kernels and restored afterwards; inputs are made contiguous. The kernels
 float32/float64, and not differentiable: calling them with tensors that require grad while grad mode
 is on raises (call them inside a ``torch.autograd.Function`` or under ``torch.no_grad()``).
 
-The model is packed once into two flat tensors, cached as ``model._cpp`` (layout in csrc/flat_model.h):
+The model is packed once into two flat tensors, cached by ``model._cached`` (rebuilt when a parameter
+changes; ``model._cpp`` shows the current packing; layout in csrc/flat_model.h):
 ``ints = [nb, nv, nl, parent, jtype, q_start, nqj, link_body]`` (int64) and
 ``reals = [R0 | p0 | axis | M per body, link_R | link_p per link]`` (the model's dtype).
 """
 from __future__ import annotations
 
+import math
 import os
 from typing import Tuple
 
@@ -82,10 +84,13 @@ def supports(m, *tensors) -> bool:
 
 
 def flat_model(m) -> Tuple[torch.Tensor, torch.Tensor]:
-    """The packed (ints, reals) of ``m``, built once and cached on ``m._cpp``."""
-    cached = getattr(m, "_cpp", None)
-    if cached is not None:
-        return cached
+    """The packed (ints, reals) of ``m``, built once and cached until a parameter of ``m`` changes."""
+    from .model import _GEOMETRY
+
+    return m._cached("cpp_flat", _GEOMETRY, lambda: _pack(m))
+
+
+def _pack(m) -> Tuple[torch.Tensor, torch.Tensor]:
     if m.M.device.type != "cpu":
         raise ValueError(f"torch_cmtm C++ kernels run on the CPU; model {m.name!r} is on {m.M.device}")
     if m.M.dtype not in (torch.float32, torch.float64):
@@ -94,13 +99,14 @@ def flat_model(m) -> Tuple[torch.Tensor, torch.Tensor]:
     _check_inertia_structure(m)
     ints = torch.tensor([nb, m.nv, nl] + list(m.parent) + list(m.jtype) + [int(s) for s in m.q_start]
                         + list(m.nqj) + list(m.link_body), dtype=torch.int64)
-    body = torch.cat((m.R0.reshape(nb, 9), m.p0.reshape(nb, 3), m.axis.reshape(nb, 3), m.M.reshape(nb, 36)), 1)
-    link = torch.cat((m.link_R.reshape(nl, 9), m.link_p.reshape(nl, 3)), 1)
+    d = lambda t: t.detach()
+    body = torch.cat((d(m.R0).reshape(nb, 9), d(m.p0).reshape(nb, 3), d(m.axis).reshape(nb, 3),
+                      d(m.M).reshape(nb, 36)), 1)
+    link = torch.cat((d(m.link_R).reshape(nl, 9), d(m.link_p).reshape(nl, 3)), 1)
     reals = torch.cat((body.reshape(-1), link.reshape(-1))).contiguous()
     if _C is not None:
         _C.check_model(ints, reals)
-    m._cpp = (ints, reals)
-    return m._cpp
+    return ints, reals
 
 
 def _check_inertia_structure(m) -> None:
@@ -129,14 +135,15 @@ def _prep(fn: str, m, q: torch.Tensor, *xs, sizes=None):
     if q.dim() == 0 or q.shape[-1] != m.nq:
         raise ValueError(f"{fn}: q has shape {tuple(q.shape)}, expected (..., {m.nq}) for model {m.name!r}")
     batch = q.shape[:-1]
+    N = math.prod(batch)
     names = ("qd", "qdd")
-    out = [q.reshape(-1, m.nq)]
+    out = [q.reshape(N, m.nq)]
     for name, x in zip(names, xs):
         if not isinstance(x, torch.Tensor):
             raise TypeError(f"{fn}: {name} must be a tensor, got {type(x).__name__}")
         if x.shape != batch + (m.nv,):
             raise ValueError(f"{fn}: {name} has shape {tuple(x.shape)}, expected {tuple(batch + (m.nv,))}")
-        out.append(x.reshape(-1, m.nv))
+        out.append(x.reshape(N, m.nv))
     if torch.is_grad_enabled() and any(t.requires_grad for t in (q,) + tuple(xs)):
         raise RuntimeError(f"{fn}: the C++ kernels are not differentiable; inputs require grad (use the torch "
                            "backend, a custom autograd Function, or torch.no_grad())")

@@ -52,16 +52,12 @@ def _pack(model: Model, dtype: torch.dtype):
 
 def flat_model(model: Model, dtype: torch.dtype):
     """(ints, reals) of csrc/flat_model.h for ``model`` in ``dtype``: ``torch_cmtm._cpp.flat_model`` when the
-    loader provides one, else packed here and cached on the model per dtype."""
+    loader provides one, else packed here; cached per dtype until a parameter of the model changes."""
     if hasattr(_cpp, "flat_model") and model.M.dtype == dtype and model.M.device.type == "cpu":
         return _cpp.flat_model(model)
-    cache = model.__dict__.get("_cpp_deriv_flat")
-    if cache is None or cache[0] is not model.M:  # Model.to() copies __dict__: rebuild for a new M
-        cache = (model.M, {})
-        model._cpp_deriv_flat = cache
-    if dtype not in cache[1]:
-        cache[1][dtype] = _pack(model, dtype)
-    return cache[1][dtype]
+    from .model import _GEOMETRY
+
+    return model._cached(("cpp_deriv_flat", dtype), _GEOMETRY, lambda: _pack(model, dtype))
 
 
 def _need():

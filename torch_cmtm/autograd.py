@@ -17,9 +17,12 @@ from . import so3
 from .algorithms import derivatives as der
 from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
-from .model import FREE, SPHERICAL, Model
+from .model import FREE, PLANAR, SPHERICAL, Model
 
 __all__ = ["KinematicsFn", "DynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
+
+
+_MAPPED = (SPHERICAL, FREE, PLANAR)  # joints whose coordinates are not their local tangent
 
 
 def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -27,8 +30,10 @@ def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -
 
     Spherical: ``d alpha = Jr(r) dr`` so ``g_r = Jr^T g``. Free ``[p, r]``: ``d alpha_lin = exp(r)^T dp``
     (the world position moves the body along ``R``), so ``g_p = exp(r) g_lin`` and ``g_r = Jr^T g_ang``.
+    Planar ``[x, y, theta]``: the local in-plane tangent is ``R2(theta)^T (dx, dy)``, so
+    ``g_xy = R2(theta) g_lin`` and ``g_theta = g_ang``. The C++ twin is csrc/vjp.cpp::coordinate_grad_kernel.
     """
-    if not any(t in (SPHERICAL, FREE) for t in model.jtype):
+    if not any(t in _MAPPED for t in model.jtype):
         return g
     from . import backend
     if backend._cpp_der_ok(q, g) and hasattr(backend._cppd, "coordinate_grad") and not g.requires_grad:
@@ -36,12 +41,16 @@ def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -
     parts, last = [], 0
     for b in range(model.nb):
         t, s, n = model.jtype[b], model.q_start[b], model.nqj[b]
-        if t not in (SPHERICAL, FREE):
+        if t not in _MAPPED:
             continue
         parts.append(g[..., last:s])
         if t == SPHERICAL:
             r = q[..., s:s + 3]
             parts.append((so3.right_jacobian(r).transpose(-1, -2) @ g[..., s:s + 3, None])[..., 0])
+        elif t == PLANAR:
+            c, sn = torch.cos(q[..., s + 2]), torch.sin(q[..., s + 2])
+            g0, g1 = g[..., s], g[..., s + 1]
+            parts.append(torch.stack((c * g0 - sn * g1, sn * g0 + c * g1, g[..., s + 2]), -1))
         else:
             r = q[..., s + 3:s + 6]
             parts.append((so3.exp(r) @ g[..., s:s + 3, None])[..., 0])
@@ -54,7 +63,7 @@ def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -
 
 
 def coordinate_jacobian(model: Model, q: torch.Tensor) -> torch.Tensor:
-    """``d(tangent)/d(q)`` (..., nv, nq): block diagonal, identity except spherical/free joints."""
+    """``d(tangent)/d(q)`` (..., nv, nq): block diagonal, identity except spherical/free/planar joints."""
     eye = torch.eye(model.nv, dtype=q.dtype, device=q.device).expand(q.shape[:-1] + (model.nv, model.nv))
     # row i of C is the cotangent map applied to the unit covector e_i: e_i^T C
     return tangent_to_coordinate_grad(model, q.unsqueeze(-2).expand(eye.shape[:-1] + (model.nq,)), eye)

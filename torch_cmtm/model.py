@@ -1,4 +1,4 @@
-"""Robot models: a tree of rigid bodies joined by revolute, prismatic, spherical, free or fixed joints.
+"""Robot models: a tree of rigid bodies joined by revolute, prismatic, spherical, planar, free or fixed joints.
 
 A model is built from a *link graph* (links with inertia, joints with parent/child links, origin and
 axis: the URDF picture) by :class:`ModelBuilder`, which
@@ -10,8 +10,18 @@ axis: the URDF picture) by :class:`ModelBuilder`, which
 
 Each body ``b`` has one joint to its parent body ``parent[b]`` (``-1``: the world); the pose of the body
 in its parent is ``A(p0[b], R0[b]) exp(K_b q_b)`` (Eq. 22's ``K``: the joint axes in the body frame).
-Coordinates and velocities follow DESIGN.md: spherical joints use rotation vectors and local angular
-velocities, free joints ``[p_world, rotation vector]`` and ``[R^T p_dot, w_local]``.
+Coordinates and velocities follow the conventions page (docs/conventions.md): spherical joints use
+rotation vectors and local angular velocities, free joints ``[p_world, rotation vector]`` and
+``[R^T p_dot, w_local]``. A planar joint with plane normal ``n`` (the URDF axis) has ``q = [x, y, theta]``:
+it moves the child by ``p = x u1 + y u2``, ``R = exp(theta n)`` in the joint frame, with the in-plane axes
+``(u1, u2) = planar_basis(n)`` (``(e_x, e_y)`` for ``n = e_z``, Pinocchio's ``JointModelPlanar``); its
+velocity ``qd = [vx, vy, omega]`` is the child's linear velocity along its own ``u1, u2`` and the angular
+rate about ``n`` (``[vx, vy] = R2(theta)^T [x_dot, y_dot]``), so ``K = [u1 u2 0; 0 0 n]`` is constant.
+
+Derived data (the per-dtype casts of :func:`torch_cmtm.validation.model_for`, the C++ packings, ``K``,
+the base acceleration from ``gravity``) lives in one cache, :meth:`Model._cached`, stamped with the
+identity and version counter of the tensors it was built from: assigning a parameter
+(``model.gravity = ...``) or editing it in place (``model.gravity[2] = -1.62``) is seen by the next call.
 """
 from __future__ import annotations
 
@@ -21,17 +31,43 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-__all__ = ["FIXED", "REVOLUTE", "PRISMATIC", "SPHERICAL", "FREE", "JOINT_TYPES", "Model", "ModelBuilder"]
+__all__ = ["FIXED", "REVOLUTE", "PRISMATIC", "SPHERICAL", "FREE", "PLANAR", "JOINT_TYPES", "Model",
+           "ModelBuilder", "ModelError", "planar_basis"]
 
-FIXED, REVOLUTE, PRISMATIC, SPHERICAL, FREE = 0, 1, 2, 3, 4
+FIXED, REVOLUTE, PRISMATIC, SPHERICAL, FREE, PLANAR = 0, 1, 2, 3, 4, 5
 JOINT_TYPES = {"fixed": FIXED, "revolute": REVOLUTE, "continuous": REVOLUTE, "prismatic": PRISMATIC,
-               "spherical": SPHERICAL, "ball": SPHERICAL, "free": FREE, "floating": FREE}
-TYPE_NAMES = {FIXED: "fixed", REVOLUTE: "revolute", PRISMATIC: "prismatic", SPHERICAL: "spherical", FREE: "free"}
-NQ = {FIXED: 0, REVOLUTE: 1, PRISMATIC: 1, SPHERICAL: 3, FREE: 6}
+               "spherical": SPHERICAL, "ball": SPHERICAL, "free": FREE, "floating": FREE, "planar": PLANAR}
+TYPE_NAMES = {FIXED: "fixed", REVOLUTE: "revolute", PRISMATIC: "prismatic", SPHERICAL: "spherical", FREE: "free",
+              PLANAR: "planar"}
+NQ = {FIXED: 0, REVOLUTE: 1, PRISMATIC: 1, SPHERICAL: 3, FREE: 6, PLANAR: 3}
+_AXIS_TYPES = (REVOLUTE, PRISMATIC, PLANAR)  # joints whose axis (a unit vector) means something
+
+# Parameters a user may set or edit in place (shape checked, cast to the model's dtype/device), and the
+# structure, which is fixed once a model is built (build a new model to change it).
+_PARAMS = ("R0", "p0", "axis", "M", "link_R", "link_p", "gravity", "lower", "upper", "velocity_limit",
+           "effort_limit")
+_GEOMETRY = ("R0", "p0", "axis", "M", "link_R", "link_p")  # what the recursions read
+_STRUCTURE = frozenset(("parent", "jtype", "nqj", "q_start", "v_start", "nq", "nv", "nb", "link_body",
+                        "link_names", "joint_names", "joint_types", "body_joint_names", "children", "depth",
+                        "ancestors", "dof_body", "dof_ancestor_mask", "link_index", "hidden_link_names",
+                        "frames_all", "root_link", "floating_base", "K"))
 
 
 class ModelError(ValueError):
     """A malformed model description (file or builder)."""
+
+
+def planar_basis(n: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """In-plane axes ``(u1, u2)`` of a planar joint with unit normal ``n``: ``u1 = e_y x n / |e_y x n|``
+    (``n x e_z / |n x e_z|`` when ``n`` is within about 25 degrees of ``+-e_y``), ``u2 = n x u1``, so
+    ``(u1, u2, n)`` is right-handed and ``n = e_z`` gives ``(e_x, e_y)``. csrc/recursion.h::planar_basis
+    is the same rule."""
+    n = np.asarray(n, dtype=np.float64)
+    a = np.array([n[2], 0.0, -n[0]])  # e_y x n
+    if a @ a < 0.19:
+        a = np.array([n[1], -n[0], 0.0])  # n x e_z
+    u1 = a / np.linalg.norm(a)
+    return u1, np.cross(n, u1)
 
 
 def _skew_np(x):
@@ -107,15 +143,26 @@ class ModelBuilder:
         """A link with mass, centre of mass and inertia about the CoM, all in the link frame."""
         if name in self.links:
             raise ModelError(f"duplicate link name {name!r}")
-        Ic = np.zeros((3, 3)) if inertia is None else np.asarray(inertia, dtype=np.float64).reshape(3, 3)
-        if mass < 0 or not np.all(np.isfinite(Ic)) or not np.all(np.isfinite(com)):
-            raise ModelError(f"link {name!r}: invalid inertial data (mass {mass})")
-        self.links[name] = _Link(name, _inertia_np(float(mass), com, Ic), hidden)
+        try:
+            Ic = np.zeros((3, 3)) if inertia is None else np.asarray(inertia, dtype=np.float64).reshape(3, 3)
+            c = np.asarray(com, dtype=np.float64).reshape(3)
+            mass = float(mass)
+        except (TypeError, ValueError) as e:
+            raise ModelError(f"link {name!r}: invalid inertial data: {e}") from e
+        if not np.isfinite(mass) or mass < 0:
+            raise ModelError(f"link {name!r}: mass must be finite and >= 0, got {mass}")
+        if not np.all(np.isfinite(Ic)) or not np.all(np.isfinite(c)):
+            raise ModelError(f"link {name!r}: non-finite centre of mass or inertia")
+        self.links[name] = _Link(name, _inertia_np(mass, c, Ic), hidden)
         return self
 
     def add_joint(self, name: str, jtype: str, parent: str, child: str, xyz=(0.0, 0.0, 0.0), rot=None,
                   axis=(0.0, 0.0, 1.0), lower=-np.inf, upper=np.inf, velocity=np.inf, effort=np.inf, mimic=None):
-        """A joint from ``parent`` to ``child``; ``rot`` is a 3x3 matrix (default identity)."""
+        """A joint from ``parent`` to ``child``; ``rot`` is a 3x3 matrix (default identity).
+
+        ``axis`` is the rotation/translation axis of a revolute/prismatic joint and the plane normal of a
+        planar one (normalised here), in the joint frame (= the child link frame at ``q = 0``).
+        """
         if name in self.joints:
             raise ModelError(f"duplicate joint name {name!r}")
         if jtype not in JOINT_TYPES:
@@ -123,7 +170,7 @@ class ModelBuilder:
                              f"(known: {', '.join(sorted(JOINT_TYPES))})")
         ax = np.asarray(axis, dtype=np.float64).reshape(3)
         t = JOINT_TYPES[jtype]
-        if t in (REVOLUTE, PRISMATIC):
+        if t in _AXIS_TYPES:
             n = np.linalg.norm(ax)
             if not np.isfinite(n) or n < 1e-12:
                 raise ModelError(f"joint {name!r}: zero or invalid axis {axis}")
@@ -132,6 +179,11 @@ class ModelBuilder:
         p = np.asarray(xyz, dtype=np.float64).reshape(3)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(p))):
             raise ModelError(f"joint {name!r}: non-finite origin")
+        if abs(np.linalg.det(R) - 1.0) > 1e-6 or np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
+            raise ModelError(f"joint {name!r}: rot is not a rotation matrix")
+        for what, v in (("lower", lower), ("upper", upper), ("velocity", velocity), ("effort", effort)):
+            if np.isnan(float(v)):
+                raise ModelError(f"joint {name!r}: {what} limit is NaN")
         self.joints[name] = _Joint(name, t, parent, child, R, p, ax, float(lower), float(upper),
                                    float(velocity), float(effort), mimic)
         return self
@@ -210,17 +262,93 @@ class ModelBuilder:
 
 
 class Model:
-    """A rigid-body tree in the CMTM form. Build with :class:`ModelBuilder`, ``load_urdf`` or ``load_mjcf``.
+    """A rigid-body tree in the CMTM form. Build with :class:`ModelBuilder`, ``load_urdf``, ``load_sdf`` or
+    ``load_mjcf``.
 
-    Attributes (bodies in depth-first order; ``nb`` bodies):
-      parent (list[int]), jtype (list[int]), q_start / v_start / nqj (lists), R0 (nb,3,3), p0 (nb,3),
-      axis (nb,3), M (nb,6,6): Eq. 16 inertia of each body in its frame (fixed children merged);
-      link_names, link_body (list[int]), link_R (L,3,3), link_p (L,3): each link as a frame of a body;
-      joint_names (moving joints in q order), joint_types, nq, nv, gravity (3,), mimic (dict).
+    Structure (fixed once built; bodies in depth-first order, ``nb`` bodies): ``parent``, ``jtype``,
+    ``q_start`` / ``v_start`` / ``nqj`` (lists), ``link_names``, ``link_body`` (list), ``joint_names`` (moving
+    joints in q order), ``joint_types``, ``nq``, ``nv``, ``K`` (Eq. 22's joint axes, derived from ``axis``).
+
+    Parameters (may be assigned, or edited in place with torch ops; every cache follows): ``R0`` (nb,3,3),
+    ``p0`` (nb,3), ``axis`` (nb,3), ``M`` (nb,6,6): the Eq. 16 inertia of each body in its frame (fixed
+    children merged); ``link_R`` (L,3,3), ``link_p`` (L,3): each link as a frame of its body;
+    ``gravity`` (3,); ``lower``, ``upper``, ``velocity_limit``, ``effort_limit`` (nv,). An assigned value is
+    cast to the model's dtype and device and must keep the shape. Plain data: ``name``, ``mimic`` (dict).
     """
 
     def __init__(self):
+        self.__dict__["_derived"] = {}
         self.name = "robot"
+
+    # ---- parameters and derived data ----------------------------------------------------------------
+    def __setattr__(self, name, value):
+        d = self.__dict__
+        if d.get("_built"):
+            if name in _STRUCTURE:
+                raise AttributeError(f"Model.{name} is part of the structure of model {self.name!r} and cannot "
+                                     "be set; build a new model (ModelBuilder, load_urdf, ...)")
+            if name in _PARAMS:
+                value = self._coerce(name, value)
+        object.__setattr__(self, name, value)
+
+    def _coerce(self, name: str, value) -> torch.Tensor:
+        """A new value for parameter ``name``: same shape, the model's dtype and device, finite (limits may
+        be infinite, not NaN)."""
+        old = self.__dict__[name]
+        try:
+            t = torch.as_tensor(value, dtype=old.dtype, device=old.device)
+        except (TypeError, ValueError, RuntimeError) as e:
+            raise TypeError(f"Model.{name}: expected a tensor of shape {tuple(old.shape)}, got "
+                            f"{type(value).__name__}") from e
+        if t.shape != old.shape:
+            raise ValueError(f"Model.{name}: expected shape {tuple(old.shape)}, got {tuple(t.shape)}")
+        if not torch._C._functorch.is_functorch_wrapped_tensor(t):
+            x = t.detach()
+            bad = torch.isnan(x) if name in ("lower", "upper", "velocity_limit", "effort_limit") \
+                else ~torch.isfinite(x)
+            if bool(bad.any()):
+                raise ValueError(f"Model.{name}: contains non-finite values")
+        return t
+
+    def _cached(self, key, sources: Sequence[str], build):
+        """``build()``, cached under ``key`` until a tensor named in ``sources`` is replaced or edited in
+        place (its identity or its version counter changes). The one cache of a model: every derived copy
+        (dtype casts, C++ packings, ``K``, the gravity base acceleration) goes through here."""
+        d = self.__dict__
+        ent = d["_derived"].get(key)
+        if ent is not None:
+            for (t, v), s in zip(ent[0], sources):
+                cur = d[s]
+                if cur is not t or cur._version != v:
+                    break
+            else:
+                return ent[1]
+        val = build()
+        d["_derived"][key] = (tuple((d[s], d[s]._version) for s in sources), val)
+        return val
+
+    def _clear_derived(self) -> None:
+        """Drop every cached derived value (they are rebuilt on demand)."""
+        self.__dict__["_derived"] = {}
+
+    @property
+    def K(self) -> List[torch.Tensor]:
+        """``K_b`` of Eq. (22)/(23) for every body: the 6 x n_b joint axes in the body frame (from ``axis``)."""
+        return self._cached("K", ("axis",), self._joint_axes)
+
+    @property
+    def _cpp(self):
+        """The C++ packing of this model when one is cached and current, else None (``torch_cmtm._cpp``)."""
+        ent = self.__dict__["_derived"].get("cpp_flat")
+        if ent is None or any(self.__dict__[s] is not t or t._version != v for (t, v), s in zip(ent[0], _GEOMETRY)):
+            return None
+        return ent[1]
+
+    @_cpp.setter
+    def _cpp(self, value):
+        if value is not None:
+            raise AttributeError("Model._cpp is derived; only None (drop the cached packing) may be assigned")
+        self.__dict__["_derived"].pop("cpp_flat", None)
 
     # ---- construction -------------------------------------------------------------------------------
     @classmethod
@@ -296,7 +424,7 @@ class Model:
         return self
 
     def _finish(self):
-        """Derived index structures (pure Python, shared by every algorithm)."""
+        """Derived index structures (pure Python, shared by every algorithm); freezes the structure."""
         nb = self.nb
         self.children = [[c for c in range(nb) if self.parent[c] == b] for b in range(nb)]
         self.depth = []
@@ -316,26 +444,33 @@ class Model:
         self.dof_ancestor_mask = torch.tensor([[bj in anc_sets[bi] for bj in self.dof_body] for bi in self.dof_body],
                                               dtype=torch.bool).reshape(len(self.dof_body), len(self.dof_body))
         self.link_index = {n: i for i, n in enumerate(self.link_names)}
-        self.K = self._joint_axes()
-        self._cpp = None  # flattened arrays for the C++ extension, built lazily
+        self.__dict__["_derived"] = {}
+        self.__dict__["_built"] = True
 
     def _joint_axes(self) -> List[torch.Tensor]:
         """``K_b`` of Eq. (22)/(23): the 6 x n_b selection of joint axes in the body frame."""
         out = []
-        dt = self.M.dtype
+        dt, dev = self.axis.dtype, self.axis.device
+        z3 = torch.zeros(3, dtype=dt, device=dev)
         for b in range(self.nb):
-            t, ax = self.jtype[b], self.axis[b]
+            t, ax = self.jtype[b], self.axis[b].detach()
             if t == REVOLUTE:
-                K = torch.cat((torch.zeros(3, dtype=dt), ax))[:, None]
+                K = torch.cat((z3, ax))[:, None]
             elif t == PRISMATIC:
-                K = torch.cat((ax, torch.zeros(3, dtype=dt)))[:, None]
+                K = torch.cat((ax, z3))[:, None]
             elif t == SPHERICAL:
-                K = torch.cat((torch.zeros(3, 3, dtype=dt), torch.eye(3, dtype=dt)))
+                K = torch.cat((torch.zeros(3, 3, dtype=dt, device=dev), torch.eye(3, dtype=dt, device=dev)))
             elif t == FREE:
-                K = torch.eye(6, dtype=dt)
+                K = torch.eye(6, dtype=dt, device=dev)
+            elif t == PLANAR:  # [u1 u2 0; 0 0 n], the in-plane axes from planar_basis(n)
+                u1, u2 = planar_basis(ax.cpu().double().numpy())
+                K = torch.zeros(6, 3, dtype=dt, device=dev)
+                K[:3, 0] = torch.as_tensor(u1, dtype=dt)
+                K[:3, 1] = torch.as_tensor(u2, dtype=dt)
+                K[3:, 2] = ax
             else:
-                K = torch.zeros(6, 0, dtype=dt)
-            out.append(K.to(self.M.device))
+                K = torch.zeros(6, 0, dtype=dt, device=dev)
+            out.append(K)
         return out
 
     # ---- public helpers -----------------------------------------------------------------------------
@@ -372,20 +507,17 @@ class Model:
         return self.link_index[name]
 
     def to(self, dtype: Optional[torch.dtype] = None, device=None) -> "Model":
-        """A copy with every tensor moved to ``dtype`` / ``device``."""
+        """A copy with every parameter tensor moved to ``dtype`` / ``device`` (and empty caches)."""
         new = Model.__new__(Model)
         new.__dict__.update(self.__dict__)
-        for k in ("R0", "p0", "axis", "M", "link_R", "link_p", "gravity", "lower", "upper",
-                  "velocity_limit", "effort_limit"):
-            setattr(new, k, getattr(self, k).to(dtype=dtype, device=device))
-        new.K = [K.to(dtype=dtype, device=device) for K in self.K]
-        new.dof_ancestor_mask = self.dof_ancestor_mask.to(device=device)
-        new._cpp = None
-        for cache in ("_casts", "_gravity_acc", "_cpp_deriv_flat"):  # derived from the old tensors
-            new.__dict__.pop(cache, None)
+        for k in _PARAMS:
+            new.__dict__[k] = getattr(self, k).to(dtype=dtype, device=device)
+        new.__dict__["dof_ancestor_mask"] = self.dof_ancestor_mask.to(device=device)
+        new.__dict__["mimic"] = dict(self.mimic)
+        new.__dict__["_derived"] = {}
         return new
 
     def __repr__(self) -> str:
         kinds = ", ".join(f"{self.joint_types.count(t)} {t}" for t in dict.fromkeys(self.joint_types))
         return (f"Model({self.name!r}: {self.nb} bodies, {len(self.link_names)} links, nq={self.nq}, "
-                f"nv={self.nv}, joints: {kinds or 'none'})")
+                f"nv={self.nv}, joints: {kinds or 'none'}{', floating base' if self.floating_base else ''})")

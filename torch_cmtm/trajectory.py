@@ -16,7 +16,8 @@ coefficients: ``y^(k)(t) = B^(k)(t) c`` with basis matrices ``B^(k)`` (T, n) com
 * :class:`JointTrajectory` — maps a coordinate curve to a model's ``(q, qd, qdd)``: spherical and free
   joints are rotation vectors ``r`` with ``psi = Jr(r) r_dot`` and ``psi_dot = Jr r_ddot + Jr_dot r_dot``
   (``R^T R_dot = [psi x]``); a free joint's linear velocity is ``R^T p_dot`` with body-frame derivative
-  ``R^T p_ddot - w x (R^T p_dot)`` (DESIGN.md conventions).
+  ``R^T p_ddot - w x (R^T p_dot)``; a planar joint ``[x, y, theta]`` has ``qd = [R2^T (x_dot, y_dot);
+  theta_dot]`` (the conventions page, docs/conventions.md).
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ import torch
 from torch import nn
 
 from . import so3
-from .model import FIXED, FREE, PRISMATIC, REVOLUTE, SPHERICAL, Model
+from .model import FIXED, FREE, PLANAR, PRISMATIC, REVOLUTE, SPHERICAL, Model
 
 __all__ = ["bspline_basis", "clamped_knots", "BSpline", "Fourier", "Polynomial", "JointTrajectory"]
 
@@ -321,9 +322,11 @@ class JointTrajectory(nn.Module):
     """A model's ``(q, qd, qdd)`` from a coordinate curve of size ``model.nq``.
 
     Curve coordinates follow ``model.q_slice``: revolute/prismatic angles, spherical rotation vectors
-    ``r``, free ``[p_world, r]``. Velocities are the model's: ``psi = Jr(r) r_dot`` and
-    ``psi_dot = Jr r_ddot + Jr_dot r_dot`` for rotations; a free joint's linear part ``R^T p_dot`` with
-    derivative ``R^T p_ddot - w x (R^T p_dot)``.
+    ``r``, free ``[p_world, r]``, planar ``[x, y, theta]``. Velocities are the model's:
+    ``psi = Jr(r) r_dot`` and ``psi_dot = Jr r_ddot + Jr_dot r_dot`` for rotations; a free joint's linear
+    part ``R^T p_dot`` with derivative ``R^T p_ddot - w x (R^T p_dot)``; a planar joint's
+    ``[R2(theta)^T (x_dot, y_dot); theta_dot]`` with derivative
+    ``[R2^T (x_ddot, y_ddot) + theta_dot (vy, -vx); theta_ddot]``.
     """
 
     def __init__(self, model: Model, curve: nn.Module):
@@ -357,8 +360,19 @@ class JointTrajectory(nn.Module):
                 vb = (Rt @ p_d[..., None])[..., 0]
                 dvb = (Rt @ p_dd[..., None])[..., 0] - torch.linalg.cross(w, vb)
                 qd_parts.append(torch.cat((vb, w), -1)); qdd_parts.append(torch.cat((dvb, dw), -1))
+            elif jt == PLANAR:
+                c, sn = torch.cos(r[..., 2:]), torch.sin(r[..., 2:])
+                xd, yd, th_d = rd[..., :1], rd[..., 1:2], rd[..., 2:]
+                xdd, ydd = rdd[..., :1], rdd[..., 1:2]
+                vx, vy = c * xd + sn * yd, -sn * xd + c * yd  # R2(theta)^T (x_dot, y_dot)
+                ax, ay = c * xdd + sn * ydd + th_d * vy, -sn * xdd + c * ydd - th_d * vx
+                qd_parts.append(torch.cat((vx, vy, th_d), -1))
+                qdd_parts.append(torch.cat((ax, ay, rdd[..., 2:]), -1))
             else:
                 raise ValueError(f"JointTrajectory: unsupported joint type {jt}")
+        if not qd_parts:  # nv == 0
+            z = y.new_zeros(y.shape[:-1] + (0,))
+            return y, z, z
         return y, torch.cat(qd_parts, -1), torch.cat(qdd_parts, -1)
 
 

@@ -6,7 +6,7 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .model import Model
+from .model import _PARAMS, Model
 
 __all__ = ["check_state", "model_for"]
 
@@ -25,17 +25,13 @@ def _all_finite(x: torch.Tensor) -> bool:
 
 
 def model_for(model: Model, dtype: torch.dtype, device: torch.device) -> Model:
-    """The model's tensors in ``dtype``/``device`` (cached on the model)."""
+    """The model's tensors in ``dtype``/``device`` (cached on the model until one of its parameters is
+    assigned or edited in place, see :meth:`Model._cached`)."""
     if not isinstance(model, Model):
         raise TypeError(f"expected a torch_cmtm.Model, got {type(model).__name__}")
     if model.M.dtype == dtype and model.M.device == device:
         return model
-    cache = model.__dict__.setdefault("_casts", {})
-    key = (dtype, str(device))
-    if key not in cache:
-        cache[key] = model.to(dtype=dtype, device=device)
-        cache[key]._casts = {}
-    return cache[key]
+    return model._cached(("cast", dtype, str(device)), _PARAMS, lambda: model.to(dtype=dtype, device=device))
 
 
 def _as_tensor(name: str, x, like: Optional[torch.Tensor], default_dtype: torch.dtype) -> torch.Tensor:
@@ -90,12 +86,10 @@ def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str]
 
 def gravity_acc(model: Model, gravity, like: torch.Tensor) -> torch.Tensor:
     """The base acceleration ``[-g; 0]`` (DESIGN.md), gravity overridable per call."""
-    if gravity is None:  # the model's own (cast with the model): built once
-        g = model.gravity
-        cached = model.__dict__.get("_gravity_acc")
-        if cached is None or cached[0] is not g or cached[1] != g._version:  # rebuilt if gravity changes
-            cached = model._gravity_acc = (g, g._version, torch.cat((-g, torch.zeros_like(g)), -1))
-        return cached[2].expand(like.shape[:-1] + (6,))
+    if gravity is None:  # the model's own (cast with the model), rebuilt when gravity changes
+        g = model._cached("gravity_acc", ("gravity",), lambda: torch.cat((-model.gravity,
+                                                                          torch.zeros_like(model.gravity)), -1))
+        return g.expand(like.shape[:-1] + (6,))
     g = torch.as_tensor(gravity, dtype=like.dtype, device=like.device)
     if g.shape[-1:] != (3,):
         raise ValueError(f"gravity must have shape (3,) (or (..., 3)), got {tuple(g.shape)}")

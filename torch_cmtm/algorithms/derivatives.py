@@ -51,7 +51,7 @@ def _KT(model: Model, b: int, x: torch.Tensor) -> torch.Tensor:
 
 def _vj(model: Model, b: int, qd: torch.Tensor) -> torch.Tensor:
     s, n = model.q_start[b], model.nqj[b]
-    return _K_times(model, b, qd[..., s:s + n]) if n else torch.zeros_like(qd[..., :1]).expand(qd.shape[:-1] + (6,))
+    return _K_times(model, b, qd[..., s:s + n]) if n else qd.new_zeros(qd.shape[:-1] + (6,))
 
 
 # ------------------------------------------------------------------------------------------------------

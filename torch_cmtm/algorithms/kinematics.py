@@ -13,7 +13,7 @@ from typing import NamedTuple
 import torch
 
 from .. import so3
-from ..model import FIXED, FREE, PRISMATIC, REVOLUTE, SPHERICAL, Model
+from ..model import FIXED, FREE, PLANAR, PRISMATIC, REVOLUTE, SPHERICAL, Model
 from ..spatial import cross_motion, inv_transform_motion
 
 __all__ = ["BodyStates", "joint_transform", "body_states", "link_states"]
@@ -36,8 +36,13 @@ class BodyStates(NamedTuple):
     ap: torch.Tensor
 
 
-def joint_transform(model: Model, b: int, qb: torch.Tensor):
-    """Relative pose ``A(p0, R0) exp(K q)`` of body b in its parent body: returns (R, p)."""
+def joint_transform(model: Model, b: int, qb: torch.Tensor, K=None):
+    """Relative pose ``A(p0, R0) exp(K q)`` of body b in its parent body: returns (R, p).
+
+    The one place (with :func:`_K_times` and ``Model._joint_axes``) where joint types differ in the
+    forward pass; csrc/recursion.h::joint_transform is its C++ twin. ``K`` is ``model.K`` (passed by loops
+    over bodies so the cache is looked up once).
+    """
     t = model.jtype[b]
     R0, p0 = model.R0[b], model.p0[b]
     batch = qb.shape[:-1]
@@ -53,14 +58,18 @@ def joint_transform(model: Model, b: int, qb: torch.Tensor):
     elif t == FREE:
         R = R0 @ so3.exp(qb[..., 3:])
         p = p0 + (R0 @ qb[..., :3, None])[..., 0]
+    elif t == PLANAR:  # p = x u1 + y u2, R = exp(theta n) in the joint frame
+        Kb = (model.K if K is None else K)[b]
+        R = R0 @ so3.exp(qb[..., 2:] * model.axis[b])
+        p = p0 + (R0 @ (Kb[:3, :2] @ qb[..., :2, None]))[..., 0]
     else:
         R = R0.expand(batch + (3, 3))
         p = p0.expand(batch + (3,))
     return R, p
 
 
-def _K_times(model: Model, b: int, x: torch.Tensor) -> torch.Tensor:
-    """``K_b x`` for joint-space x (..., n_b) -> (..., 6) without a matmul."""
+def _K_times(model: Model, b: int, x: torch.Tensor, K=None) -> torch.Tensor:
+    """``K_b x`` for joint-space x (..., n_b) -> (..., 6) without a matmul (``K``: ``model.K``, optional)."""
     t = model.jtype[b]
     if t == REVOLUTE:
         return torch.cat((torch.zeros_like(x).expand(x.shape[:-1] + (3,)), x * model.axis[b]), -1)
@@ -68,6 +77,8 @@ def _K_times(model: Model, b: int, x: torch.Tensor) -> torch.Tensor:
         return torch.cat((x * model.axis[b], torch.zeros_like(x).expand(x.shape[:-1] + (3,))), -1)
     if t == SPHERICAL:
         return torch.cat((torch.zeros_like(x), x), -1)
+    if t == PLANAR:
+        return x @ (model.K if K is None else K)[b].T
     return x  # free: K = E6
 
 
@@ -78,10 +89,11 @@ def body_states(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tens
     batch = q.shape[:-1]
     dt, dev = q.dtype, q.device
     zero6 = torch.zeros(batch + (6,), dtype=dt, device=dev)
+    K = model.K
     Rs, ps, Rrs, prs, vs, as_, vps, aps = ([None] * model.nb for _ in range(8))
     for b in range(model.nb):
         s, n = model.q_start[b], model.nqj[b]
-        Rr, pr = joint_transform(model, b, q[..., s:s + n])
+        Rr, pr = joint_transform(model, b, q[..., s:s + n], K)
         par = model.parent[b]
         if par < 0:
             R, p = Rr, pr
@@ -93,9 +105,9 @@ def body_states(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tens
             vp = inv_transform_motion(Rr, pr, vs[par])
             ap = inv_transform_motion(Rr, pr, as_[par])
         if n:
-            vj = _K_times(model, b, qd[..., s:s + n])
+            vj = _K_times(model, b, qd[..., s:s + n], K)
             v = vp + vj
-            a = ap + _K_times(model, b, qdd[..., s:s + n]) + cross_motion(vp, vj)
+            a = ap + _K_times(model, b, qdd[..., s:s + n], K) + cross_motion(vp, vj)
         else:
             v, a = vp, ap
         Rs[b], ps[b], Rrs[b], prs[b], vs[b], as_[b], vps[b], aps[b] = R, p, Rr, pr, v, a, vp, ap
