@@ -77,7 +77,7 @@ def v_perm(model: "tc.Model", pm) -> np.ndarray:
     for name in model.joint_names:
         j = pm.joints[pm.getJointId(name)]
         P.extend(range(j.idx_v, j.idx_v + j.nv))
-    return np.asarray(P)
+    return np.asarray(P, dtype=np.int64)
 
 
 def random_state(model: "tc.Model", n: int, seed: int = 0, scale_v: float = 1.0, scale_a: float = 1.0):

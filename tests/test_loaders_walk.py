@@ -1,0 +1,182 @@
+"""Acceptance walk of the loaders: every URDF shipped in example-robot-data that Pinocchio's
+``buildModelFromUrdf`` loads (fixed and floating base) against Pinocchio, and every MJCF shipped with
+gymnasium that MuJoCo compiles against ``mj_inverse``.
+
+URDF oracle: Pinocchio ``rnea`` and ``forwardKinematics`` + ``getFrameVelocity/Acceleration(LOCAL)`` on the
+same states (continuous joints in Pinocchio's ``(cos, sin)`` coordinates, ``oracles.to_pin``); ``nv`` must
+equal Pinocchio's; torques, link poses, LOCAL link velocities and accelerations within 1e-10 of the
+largest magnitude of each quantity. MJCF oracle: ``mj_inverse`` with springs, dampers, friction loss,
+armature, fluid forces, gravity compensation and constraints switched off (pure rigid-body inverse
+dynamics). Each file is read once; a few random states each.
+"""
+from __future__ import annotations
+
+import glob
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import oracles as O
+import torch_cmtm as tc
+
+pin = pytest.importorskip("pinocchio")
+mujoco = pytest.importorskip("mujoco")
+
+RTOL = 1e-10
+N_STATES = 2
+
+
+def _erd_urdfs():
+    root = os.path.dirname(O.erd_path("panda_description"))
+    return root, sorted(glob.glob(os.path.join(root, "**", "*.urdf"), recursive=True))
+
+
+def _gym_mjcfs():
+    gym = pytest.importorskip("gymnasium")
+    return sorted(glob.glob(os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "*.xml")))
+
+
+def _rel_err(ours, ref):
+    ref = np.asarray(ref, dtype=np.float64)
+    scale = max(float(np.abs(ref).max()) if ref.size else 0.0, 1e-12)
+    return float(np.abs(np.asarray(ours, dtype=np.float64) - ref).max() / scale) if ref.size else 0.0
+
+
+def _pin_quietly(path, *args):
+    """``buildModelFromUrdf``; None if Pinocchio refuses the file (urdfdom prints to stderr: silenced)."""
+    fd = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            return pin.buildModelFromUrdf(path, *args)
+    except Exception:  # noqa: BLE001 - Pinocchio raises assorted types for files it cannot read
+        return None
+    finally:
+        os.dup2(fd, 2)
+        os.close(fd)
+
+
+def _compare_urdf(m, pm, seed):
+    """Max relative errors (tau, R, p, v, w, dv, dw) of ours against Pinocchio on N_STATES random states."""
+    q, qd, qdd = O.random_state(m, N_STATES, seed=seed)
+    T = lambda x: torch.as_tensor(x, dtype=torch.float64)
+    tau = tc.inverse_dynamics(m, T(q), T(qd), T(qdd)).numpy()
+    fk = tc.forward_kinematics(m, T(q), T(qd), T(qdd))
+    P = O.v_perm(m, pm)
+    fids = [pm.getFrameId(n, pin.BODY) for n in m.link_names]
+    assert all(f < pm.nframes for f in fids), "a link has no Pinocchio BODY frame"
+    pd = pm.createData()
+    ref = {k: np.zeros((N_STATES,) + tuple(getattr(fk, k).shape[1:])) for k in ("R", "p", "v", "w", "dv", "dw")}
+    ref_tau = np.zeros((N_STATES, m.nv))
+    for i in range(N_STATES):
+        qp, vp, ap = O.to_pin(m, pm, q[i], qd[i], qdd[i])
+        ref_tau[i] = pin.rnea(pm, pd, qp, vp, ap)[P]
+        pin.forwardKinematics(pm, pd, qp, vp, ap)
+        pin.updateFramePlacements(pm, pd)
+        for li, f in enumerate(fids):
+            V = pin.getFrameVelocity(pm, pd, f, pin.LOCAL)
+            A = pin.getFrameAcceleration(pm, pd, f, pin.LOCAL)
+            ref["R"][i, li], ref["p"][i, li] = pd.oMf[f].rotation, pd.oMf[f].translation
+            ref["v"][i, li], ref["w"][i, li] = V.linear, V.angular
+            ref["dv"][i, li], ref["dw"][i, li] = A.linear, A.angular
+    errs = {"tau": _rel_err(tau, ref_tau)}
+    errs.update({k: _rel_err(getattr(fk, k).numpy(), ref[k]) for k in ref})
+    return errs
+
+
+def test_walk_example_robot_data_urdfs():
+    """Every URDF that Pinocchio loads: loads here, same nv, same torques, poses, LOCAL velocities and
+    accelerations (fixed and floating base)."""
+    root, files = _erd_urdfs()
+    tried, matched, failures = 0, 0, []
+    for k, path in enumerate(files):
+        rel = os.path.relpath(path, root)
+        pm_fixed = _pin_quietly(path)
+        if pm_fixed is None:
+            continue  # Pinocchio (urdfdom) refuses it: not part of the walk
+        pm_free = _pin_quietly(path, pin.JointModelFreeFlyer())
+        with open(path, "rb") as fh:
+            data = fh.read()  # read once, built twice
+        tried += 1
+        ok = True
+        for fb, pm in ((False, pm_fixed), (True, pm_free)):
+            try:
+                m = tc.load_urdf(data, floating_base=fb)
+            except Exception as e:  # noqa: BLE001 - reported below with the file
+                failures.append(f"{rel} (floating_base={fb}): {type(e).__name__}: {e}")
+                ok = False
+                continue
+            if m.nv != pm.nv:
+                failures.append(f"{rel} (floating_base={fb}): nv {m.nv} vs Pinocchio {pm.nv}")
+                ok = False
+                continue
+            errs = _compare_urdf(m, pm, seed=k)
+            bad = {q: e for q, e in errs.items() if not e <= RTOL}
+            if bad:
+                failures.append(f"{rel} (floating_base={fb}): " + ", ".join(f"{q} {e:.2e}" for q, e in bad.items()))
+                ok = False
+        matched += ok
+    print(f"example-robot-data URDF walk: {len(files)} files, {tried} loaded by Pinocchio, {matched} matched")
+    assert tried >= 60, f"only {tried} URDFs found that Pinocchio loads"
+    assert not failures, "\n".join(failures)
+
+
+# ---------------------------------------------------------------------------------------------- MJCF
+def _rigid_body_only(mj):
+    """Switch off everything in MuJoCo that is not rigid-body inverse dynamics (in place).
+
+    ``mj_setConst`` afterwards matters: MuJoCo's "simple" bodies (``body_simple``, e.g. pusher.xml's object
+    and goal on axis-aligned slides) take their mass-matrix diagonal from ``dof_M0``, computed by the
+    compiler with the armature included; without recomputing it, the zeroed armature (0.04 there) stays.
+    """
+    D = mujoco.mjtDisableBit
+    mj.opt.disableflags |= (int(D.mjDSBL_CONSTRAINT) | int(D.mjDSBL_SPRING) | int(D.mjDSBL_DAMPER)
+                            | int(D.mjDSBL_CONTACT))
+    mj.opt.density, mj.opt.viscosity = 0.0, 0.0
+    for name in ("dof_armature", "dof_damping", "dof_frictionloss", "jnt_stiffness", "body_gravcomp",
+                 "actuator_armature", "tendon_armature"):
+        if hasattr(mj, name):
+            getattr(mj, name)[:] = 0
+    mujoco.mj_setConst(mj, mujoco.MjData(mj))
+    return mj
+
+
+def _mj_inverse(mj, sm, q, qd, qdd):
+    d = mujoco.MjData(mj)
+    qpos, qvel, qacc = (x.numpy() for x in sm.mujoco_state(q, qd, qdd))
+    out = np.zeros((q.shape[0], mj.nv))
+    for i in range(q.shape[0]):
+        d.qpos[:], d.qvel[:], d.qacc[:] = qpos[i], qvel[i], qacc[i]
+        mujoco.mj_inverse(mj, d)
+        out[i] = d.qfrc_inverse
+    return sm.tau(qpos, out).numpy()
+
+
+def test_walk_gymnasium_mjcfs():
+    """Every MJCF shipped with gymnasium that MuJoCo compiles: torques equal mj_inverse's."""
+    files = _gym_mjcfs()
+    tried, matched, failures = 0, 0, []
+    for k, path in enumerate(files):
+        try:
+            mj = mujoco.MjModel.from_xml_path(path)
+        except ValueError:
+            continue
+        tried += 1
+        model = tc.load_mjcf(mj)
+        assert model.nv == mj.nv
+        sm = tc.MujocoStateMap(model, mj)
+        _rigid_body_only(mj)
+        g = torch.Generator().manual_seed(k)
+        q = torch.randn(3, model.nq, generator=g, dtype=torch.float64)
+        qd = torch.randn(3, model.nv, generator=g, dtype=torch.float64)
+        qdd = torch.randn(3, model.nv, generator=g, dtype=torch.float64)
+        err = _rel_err(tc.inverse_dynamics(model, q, qd, qdd).numpy(), _mj_inverse(mj, sm, q, qd, qdd))
+        if err <= RTOL:
+            matched += 1
+        else:
+            failures.append(f"{os.path.basename(path)}: tau {err:.2e}")
+    print(f"gymnasium MJCF walk: {len(files)} files, {tried} compiled by MuJoCo, {matched} matched")
+    assert tried >= 10
+    assert not failures, "\n".join(failures)
