@@ -60,6 +60,9 @@ def to_pin(model: "tc.Model", pm, q, qd=None, qdd=None):
         elif jt == "spherical":
             quat = tc.so3.rotvec_to_quat(torch.as_tensor(q[s])).numpy()  # w x y z
             qp[iq:iq + 4] = [quat[1], quat[2], quat[3], quat[0]]
+        elif jt == "planar":  # ours [x, y, theta], Pinocchio's [x, y, cos, sin]; same velocity
+            x, y, th = q[s]
+            qp[iq:iq + 4] = [x, y, np.cos(th), np.sin(th)]
         elif j.nq == 2 and j.nv == 1:  # Pinocchio's unbounded revolute: (cos, sin)
             qp[iq:iq + 2] = [np.cos(q[s][0]), np.sin(q[s][0])]
         else:
@@ -84,7 +87,8 @@ def random_state(model: "tc.Model", n: int, seed: int = 0, scale_v: float = 1.0,
     """``n`` random states (numpy float64): q (n, nq), qd, qdd (n, nv).
 
     Revolute/prismatic coordinates uniform in [-pi, pi] / [-0.5, 0.5] (inside URDF limits when they are
-    finite), free joints: position in [-1, 1]^3, rotation vector of angle < pi; spherical: angle < pi.
+    finite), free joints: position in [-1, 1]^3, rotation vector of angle < pi; spherical: angle < pi;
+    planar: (x, y) in [-1, 1]^2, theta in [-pi, pi].
     """
     rng = np.random.default_rng(seed)
     q = np.zeros((n, model.nq))
@@ -96,6 +100,9 @@ def random_state(model: "tc.Model", n: int, seed: int = 0, scale_v: float = 1.0,
             q[:, s.start + 3:s.stop] = _rand_rotvec(rng, n)
         elif jt == "spherical":
             q[:, s] = _rand_rotvec(rng, n)
+        elif jt == "planar":
+            q[:, s.start:s.start + 2] = rng.uniform(-1, 1, (n, 2))
+            q[:, s.start + 2] = rng.uniform(-np.pi, np.pi, n)
         else:
             span = np.pi if jt == "revolute" else 0.5
             a, b = max(lo[s.start], -span), min(hi[s.start], span)

@@ -362,10 +362,10 @@ class JointTrajectory(nn.Module):
                 qd_parts.append(torch.cat((vb, w), -1)); qdd_parts.append(torch.cat((dvb, dw), -1))
             elif jt == PLANAR:
                 c, sn = torch.cos(r[..., 2:]), torch.sin(r[..., 2:])
-                xd, yd, th_d = rd[..., :1], rd[..., 1:2], rd[..., 2:]
-                xdd, ydd = rdd[..., :1], rdd[..., 1:2]
-                vx, vy = c * xd + sn * yd, -sn * xd + c * yd  # R2(theta)^T (x_dot, y_dot)
-                ax, ay = c * xdd + sn * ydd + th_d * vy, -sn * xdd + c * ydd - th_d * vx
+                x_d, y_d, th_d = rd[..., :1], rd[..., 1:2], rd[..., 2:]
+                x_dd, y_dd = rdd[..., :1], rdd[..., 1:2]
+                vx, vy = c * x_d + sn * y_d, -sn * x_d + c * y_d  # R2(theta)^T (x_dot, y_dot)
+                ax, ay = c * x_dd + sn * y_dd + th_d * vy, -sn * x_dd + c * y_dd - th_d * vx
                 qd_parts.append(torch.cat((vx, vy, th_d), -1))
                 qdd_parts.append(torch.cat((ax, ay, rdd[..., 2:]), -1))
             else:
