@@ -152,3 +152,44 @@ def pin_external_wrench(pm, pd):
 def zmp_np(F: np.ndarray, h: float = 0.0) -> np.ndarray:
     """DESIGN.md: ZMP on z = h from F_ex = [f; n] (world, about the origin)."""
     return np.array([-(F[4] - h * F[0]) / F[2], (F[3] + h * F[1]) / F[2]])
+
+
+def rel_err(ours, ref) -> float:
+    """max |ours - ref| / max |ref| (0 for empty arrays; the scale floored at 1e-12)."""
+    ours = ours.detach().double().numpy() if isinstance(ours, torch.Tensor) else np.asarray(ours, dtype=np.float64)
+    ref = np.asarray(ref, dtype=np.float64)
+    if ref.size == 0:
+        return 0.0
+    return float(np.abs(ours - ref).max() / max(float(np.abs(ref).max()), 1e-12))
+
+
+def compare_with_pinocchio(model: "tc.Model", pm, n: int, seed: int):
+    """Max relative errors of ours against Pinocchio on ``n`` random states (``random_state``): joint
+    torques (``rnea``) and, for every link, the world pose and the LOCAL velocity and acceleration
+    (``forwardKinematics`` + ``getFrameVelocity/Acceleration``). Returns {quantity: error}."""
+    import pinocchio as pin
+
+    q, qd, qdd = random_state(model, n, seed=seed)
+    T = lambda x: torch.as_tensor(x, dtype=torch.float64)
+    tau = tc.inverse_dynamics(model, T(q), T(qd), T(qdd)).numpy()
+    fk = tc.forward_kinematics(model, T(q), T(qd), T(qdd))
+    P = v_perm(model, pm)
+    fids = [pm.getFrameId(name, pin.BODY) for name in model.link_names]
+    assert all(f < pm.nframes for f in fids), "a link has no Pinocchio BODY frame"
+    pd = pm.createData()
+    ref = {k: np.zeros((n,) + tuple(getattr(fk, k).shape[1:])) for k in ("R", "p", "v", "w", "dv", "dw")}
+    ref_tau = np.zeros((n, model.nv))
+    for i in range(n):
+        qp, vp, ap = to_pin(model, pm, q[i], qd[i], qdd[i])
+        ref_tau[i] = pin.rnea(pm, pd, qp, vp, ap)[P]
+        pin.forwardKinematics(pm, pd, qp, vp, ap)
+        pin.updateFramePlacements(pm, pd)
+        for li, f in enumerate(fids):
+            V = pin.getFrameVelocity(pm, pd, f, pin.LOCAL)
+            A = pin.getFrameAcceleration(pm, pd, f, pin.LOCAL)
+            ref["R"][i, li], ref["p"][i, li] = pd.oMf[f].rotation, pd.oMf[f].translation
+            ref["v"][i, li], ref["w"][i, li] = V.linear, V.angular
+            ref["dv"][i, li], ref["dw"][i, li] = A.linear, A.angular
+    errs = {"tau": rel_err(tau, ref_tau)}
+    errs.update({k: rel_err(getattr(fk, k).numpy(), ref[k]) for k in ref})
+    return errs

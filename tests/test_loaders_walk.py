@@ -38,12 +38,6 @@ def _gym_mjcfs():
     return sorted(glob.glob(os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "*.xml")))
 
 
-def _rel_err(ours, ref):
-    ref = np.asarray(ref, dtype=np.float64)
-    scale = max(float(np.abs(ref).max()) if ref.size else 0.0, 1e-12)
-    return float(np.abs(np.asarray(ours, dtype=np.float64) - ref).max() / scale) if ref.size else 0.0
-
-
 def _pin_quietly(path, *args):
     """``buildModelFromUrdf``; None if Pinocchio refuses the file (urdfdom prints to stderr: silenced)."""
     fd = os.dup(2)
@@ -56,34 +50,6 @@ def _pin_quietly(path, *args):
     finally:
         os.dup2(fd, 2)
         os.close(fd)
-
-
-def _compare_urdf(m, pm, seed):
-    """Max relative errors (tau, R, p, v, w, dv, dw) of ours against Pinocchio on N_STATES random states."""
-    q, qd, qdd = O.random_state(m, N_STATES, seed=seed)
-    T = lambda x: torch.as_tensor(x, dtype=torch.float64)
-    tau = tc.inverse_dynamics(m, T(q), T(qd), T(qdd)).numpy()
-    fk = tc.forward_kinematics(m, T(q), T(qd), T(qdd))
-    P = O.v_perm(m, pm)
-    fids = [pm.getFrameId(n, pin.BODY) for n in m.link_names]
-    assert all(f < pm.nframes for f in fids), "a link has no Pinocchio BODY frame"
-    pd = pm.createData()
-    ref = {k: np.zeros((N_STATES,) + tuple(getattr(fk, k).shape[1:])) for k in ("R", "p", "v", "w", "dv", "dw")}
-    ref_tau = np.zeros((N_STATES, m.nv))
-    for i in range(N_STATES):
-        qp, vp, ap = O.to_pin(m, pm, q[i], qd[i], qdd[i])
-        ref_tau[i] = pin.rnea(pm, pd, qp, vp, ap)[P]
-        pin.forwardKinematics(pm, pd, qp, vp, ap)
-        pin.updateFramePlacements(pm, pd)
-        for li, f in enumerate(fids):
-            V = pin.getFrameVelocity(pm, pd, f, pin.LOCAL)
-            A = pin.getFrameAcceleration(pm, pd, f, pin.LOCAL)
-            ref["R"][i, li], ref["p"][i, li] = pd.oMf[f].rotation, pd.oMf[f].translation
-            ref["v"][i, li], ref["w"][i, li] = V.linear, V.angular
-            ref["dv"][i, li], ref["dw"][i, li] = A.linear, A.angular
-    errs = {"tau": _rel_err(tau, ref_tau)}
-    errs.update({k: _rel_err(getattr(fk, k).numpy(), ref[k]) for k in ref})
-    return errs
 
 
 def test_walk_example_robot_data_urdfs():
@@ -112,7 +78,7 @@ def test_walk_example_robot_data_urdfs():
                 failures.append(f"{rel} (floating_base={fb}): nv {m.nv} vs Pinocchio {pm.nv}")
                 ok = False
                 continue
-            errs = _compare_urdf(m, pm, seed=k)
+            errs = O.compare_with_pinocchio(m, pm, N_STATES, seed=k)
             bad = {q: e for q, e in errs.items() if not e <= RTOL}
             if bad:
                 failures.append(f"{rel} (floating_base={fb}): " + ", ".join(f"{q} {e:.2e}" for q, e in bad.items()))
@@ -172,7 +138,7 @@ def test_walk_gymnasium_mjcfs():
         q = torch.randn(3, model.nq, generator=g, dtype=torch.float64)
         qd = torch.randn(3, model.nv, generator=g, dtype=torch.float64)
         qdd = torch.randn(3, model.nv, generator=g, dtype=torch.float64)
-        err = _rel_err(tc.inverse_dynamics(model, q, qd, qdd).numpy(), _mj_inverse(mj, sm, q, qd, qdd))
+        err = O.rel_err(tc.inverse_dynamics(model, q, qd, qdd).numpy(), _mj_inverse(mj, sm, q, qd, qdd))
         if err <= RTOL:
             matched += 1
         else:
