@@ -507,11 +507,14 @@ class Model:
         return self.link_index[name]
 
     def to(self, dtype: Optional[torch.dtype] = None, device=None) -> "Model":
-        """A copy with every parameter tensor moved to ``dtype`` / ``device`` (and empty caches)."""
+        """A copy with every parameter tensor moved to ``dtype`` / ``device`` (and empty caches). The copy's
+        tensors are its own (cloned when nothing moves), so editing one model never changes the other."""
         new = Model.__new__(Model)
         new.__dict__.update(self.__dict__)
         for k in _PARAMS:
-            new.__dict__[k] = getattr(self, k).to(dtype=dtype, device=device)
+            t = getattr(self, k)
+            moved = t.to(dtype=dtype, device=device)
+            new.__dict__[k] = moved.clone() if moved is t else moved
         new.__dict__["dof_ancestor_mask"] = self.dof_ancestor_mask.to(device=device)
         new.__dict__["mimic"] = dict(self.mimic)
         new.__dict__["_derived"] = {}
