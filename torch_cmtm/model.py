@@ -137,6 +137,8 @@ class ModelBuilder:
         self.links: Dict[str, _Link] = {}
         self.joints: Dict[str, _Joint] = {}
         self.gravity = tuple(float(g) for g in gravity)
+        if len(self.gravity) != 3 or not np.all(np.isfinite(self.gravity)):
+            raise ModelError(f"gravity must be 3 finite numbers, got {gravity}")
         self.name = name
 
     def add_link(self, name: str, mass: float = 0.0, com=(0.0, 0.0, 0.0), inertia=None, hidden: bool = False):
@@ -391,6 +393,12 @@ class Model:
                 attach(j.child, b, np.eye(3), np.zeros(3))
 
         attach(root, 0, np.eye(3), np.zeros(3))
+        for b, Mb in enumerate(M):  # merging huge (finite) inertias can still overflow
+            if not np.all(np.isfinite(Mb)):
+                raise ModelError(f"body {b} ({jnames[b] or root!r}): the merged inertia is not finite")
+        for f in frames:
+            if not (np.all(np.isfinite(f[2])) and np.all(np.isfinite(f[3]))):
+                raise ModelError(f"link {f[0]!r}: its frame in its body is not finite")
         nb = len(parent)
         self.parent = parent
         self.jtype = jtype

@@ -144,8 +144,18 @@ def load_mjcf(path_or_xml, dtype: torch.dtype = torch.float64, sites: bool = Tru
     Raises FileNotFoundError (missing path), :class:`ModelError` (XML or compile error reported by
     MuJoCo, name clashes, unsupported joints).
     """
-    mujoco = _mujoco()
     mj = compile_mjcf(path_or_xml)
+    try:
+        return _build(mj, dtype, sites)
+    except ModelError as e:
+        src = "the MJCF string" if isinstance(path_or_xml, str) and path_or_xml.lstrip().startswith("<") else (
+            "the MjModel" if not isinstance(path_or_xml, (str, os.PathLike)) else repr(os.fspath(path_or_xml)))
+        msg = str(e)
+        raise ModelError(msg if msg.startswith("load_mjcf") else f"load_mjcf: {src}: {msg}") from None
+
+
+def _build(mj, dtype, sites) -> Model:
+    mujoco = _mujoco()
     types = _joint_types(mujoco)
     bnames, jnames, snames = _names(mujoco, mj)
     model_name = bytes(mj.names).split(b"\0", 1)[0].decode() or "mjcf"  # the model name is names[0]
