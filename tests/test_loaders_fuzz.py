@@ -1,5 +1,5 @@
-"""Seeded mutation fuzzing of the loaders on real files (Panda, Talos, ANYmal, HyQ as URDF; the seed paper's
-spherical arm and gymnasium's ant as MJCF): truncation, deleted and duplicated elements, garbage bytes,
+"""Seeded mutation fuzzing of the loaders on real files (Panda, Talos, ANYmal, HyQ as URDF; Panda as SDF;
+the seed paper's spherical arm and gymnasium's ant as MJCF): truncation, deleted and duplicated elements, garbage bytes,
 NaN/inf/garbage attribute values and numbers. Every case must either load with finite numbers (a finite
 model whose inverse dynamics and kinematics on a random state are finite) or raise ModelError: never
 another exception type, never a NaN."""
@@ -104,4 +104,12 @@ def test_fuzz_mjcf(path):
         data = fh.read()
     load = lambda b: tc.load_mjcf(b.decode("utf-8", errors="replace").replace("\0", "?") or "<x/>")
     loaded, errors = _fuzz(load, data, seed=len(path))
+    assert loaded > N_CASES // 10 and errors > N_CASES // 10, (loaded, errors)
+
+
+def test_fuzz_sdf():
+    from test_loaders_sdf import sdf_twin
+
+    data = sdf_twin(O.erd_path(URDFS["panda"]), "relative").encode()
+    loaded, errors = _fuzz(lambda b: tc.load_sdf(b), data, seed=7)
     assert loaded > N_CASES // 10 and errors > N_CASES // 10, (loaded, errors)

@@ -2,7 +2,7 @@
 transformation matrix (CMTM) of Ayusawa & Yoshida."""
 from . import so3, spatial
 from .model import FIXED, FREE, PLANAR, PRISMATIC, REVOLUTE, SPHERICAL, Model, ModelBuilder, ModelError
-from .loaders import MujocoStateMap, load_mjcf, load_urdf
+from .loaders import MujocoStateMap, load_mjcf, load_sdf, load_urdf
 from .api import (FKResult, bias_forces, center_of_mass, external_wrench, forward_kinematics,
                   inverse_dynamics, joint_forces, mass_matrix, zmp)
 from .backend import get_backend, get_gradient_mode, gradient_mode, set_backend, set_gradient_mode
