@@ -108,6 +108,7 @@ class Numbers:
         self.who, self.label = who, label
 
     def error(self, where: str, what: str) -> ModelError:
+        """The ModelError ``"<who>: <source>: <where>: <what>"``."""
         return ModelError(f"{self.who}: {self.label}: {where}: {what}")
 
     def vector(self, text: Optional[str], n: int, where: str, default=None, finite: bool = True,

@@ -24,7 +24,7 @@ the SDFormat specification (sdformat.org, "Pose frame semantics") are applied he
   ``<axis><limit>``: ``lower``/``upper`` (absent or beyond 1e16: unlimited), ``effort``/``velocity``
   (absent or negative: unlimited). A joint frame that is not the child link's frame is modelled by a
   hidden massless link at the joint frame and a fixed joint to the child, so every link keeps its frame;
-- explicit ``<frame>``s become links (massless frames fixed to the link they are attached to).
+- explicit ``<frame>`` elements become links (massless frames fixed to the link they are attached to).
 
 Ignored: visuals, collisions, sensors, plugins, materials, ``<static>``, ``<self_collide>``, joint
 dynamics, ``<gravity>`` flags. Closed kinematic loops (e.g. cassie's four-bar linkages and gearbox
@@ -67,6 +67,7 @@ class _Reader:
         self.version = version
 
     def err(self, msg: str) -> ModelError:
+        """The ModelError ``"load_sdf: <source>: <msg>"``."""
         return ModelError(f"{_WHO}: {self.label}: {msg}")
 
     def pose(self, el, where: str):
@@ -93,12 +94,14 @@ class _Reader:
         return R, v[:3], rel.strip()
 
     def number(self, el, tag: str, where: str, default: float, allow_inf: bool = False) -> float:
+        """The number in the text of ``el``'s child ``tag`` (``default`` when absent or empty)."""
         c = None if el is None else first(el, tag)
         if c is None or c.text is None or not c.text.strip():
             return default
         return self.num.scalar(c.text.strip(), f"{where} <{tag}>", allow_inf=allow_inf)
 
     def text(self, el, tag: str) -> Optional[str]:
+        """The stripped text of ``el``'s child ``tag`` (None when absent)."""
         c = first(el, tag)
         return None if c is None or c.text is None else c.text.strip()
 
@@ -277,7 +280,7 @@ def load_sdf(path_or_xml, floating_base: bool = False, root_link: Optional[str] 
              dtype: torch.dtype = torch.float64, gravity=(0.0, 0.0, -9.81)) -> Model:
     """Load a single-model SDF file (a path, XML text or bytes) as a :class:`Model`.
 
-    Links keep their SDF names and frames (explicit ``<frame>``s become links too); joints keep their
+    Links keep their SDF names and frames (explicit ``<frame>`` elements become links too); joints keep their
     names and their SDF types (continuous = revolute without limits, ball = spherical). A fixed-base model
     (``floating_base=False``) hangs from a massless link ``"world"`` placed by the model's ``<pose>``;
     ``floating_base=True`` adds a free joint at the root link instead. ``root_link`` re-roots the tree as
