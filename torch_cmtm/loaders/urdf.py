@@ -12,9 +12,10 @@ defaults of urdfdom (the parser behind Pinocchio's ``buildModelFromUrdf``):
   ``<axis xyz>`` (default ``(1, 0, 0)``), ``<limit lower upper effort velocity>`` (``lower``/``upper``
   default 0 when ``<limit>`` is there, ``effort``/``velocity`` default unlimited; no ``<limit>``: unlimited)
   and ``<mimic joint multiplier offset>`` (defaults 1 and 0). Types: ``fixed``, ``revolute``,
-  ``continuous`` (revolute without position limits), ``prismatic``, ``planar`` (plane normal = axis,
-  ``q = [x, y, theta]``, see :mod:`torch_cmtm.model`) and ``floating`` (only from a massless root link:
-  it becomes the free joint of a floating base).
+  ``continuous`` (revolute without position limits), ``prismatic``, ``planar`` (plane normal = axis, as
+  the URDF specification says, ``q = [x, y, theta]``, see :mod:`torch_cmtm.model`; Pinocchio's parser
+  ignores the axis and always takes the normal ``z``, so the two agree for ``<axis xyz="0 0 1"/>``) and
+  ``floating`` (only from a massless root link: it becomes the free joint of a floating base).
 
 Everything else is ignored and can never reject a file: ``<visual>``, ``<collision>``, ``<material>``,
 ``<texture>``, ``<transmission>``, ``<gazebo>``, ``<sensor>``, ``<dynamics>``, ``<calibration>``,
