@@ -95,8 +95,9 @@ def test_fuzz_urdf(name):
 
 
 @pytest.mark.parametrize("path", [os.path.join(ROOT, "models", "spherical_arm.xml"), "ant"])
-def test_fuzz_mjcf(path):
+def test_fuzz_mjcf(path, tmp_path, monkeypatch):
     pytest.importorskip("mujoco")
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
     if path == "ant":
         gym = pytest.importorskip("gymnasium")
         path = os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "ant.xml")

@@ -120,8 +120,9 @@ def _mj_inverse(mj, sm, q, qd, qdd):
     return sm.tau(qpos, out).numpy()
 
 
-def test_walk_gymnasium_mjcfs():
+def test_walk_gymnasium_mjcfs(tmp_path, monkeypatch):
     """Every MJCF shipped with gymnasium that MuJoCo compiles: torques equal mj_inverse's."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
     files = _gym_mjcfs()
     tried, matched, failures = 0, 0, []
     for k, path in enumerate(files):

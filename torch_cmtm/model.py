@@ -318,16 +318,20 @@ class Model:
         (dtype casts, C++ packings, ``K``, the gravity base acceleration) goes through here."""
         d = self.__dict__
         ent = d["_derived"].get(key)
-        if ent is not None:
-            for (t, v), s in zip(ent[0], sources):
-                cur = d[s]
-                if cur is not t or cur._version != v:
-                    break
-            else:
-                return ent[1]
+        if ent is not None and self._current(ent[0], sources):
+            return ent[1]
         val = build()
         d["_derived"][key] = (tuple((d[s], d[s]._version) for s in sources), val)
         return val
+
+    def _current(self, stamp, sources) -> bool:
+        """Whether every source tensor is still the one (identity, version counter) in ``stamp``."""
+        d = self.__dict__
+        for (t, v), s in zip(stamp, sources):
+            cur = d[s]
+            if cur is not t or cur._version != v:
+                return False
+        return True
 
     def _clear_derived(self) -> None:
         """Drop every cached derived value (they are rebuilt on demand)."""
@@ -342,9 +346,7 @@ class Model:
     def _cpp(self):
         """The C++ packing of this model when one is cached and current, else None (``torch_cmtm._cpp``)."""
         ent = self.__dict__["_derived"].get("cpp_flat")
-        if ent is None or any(self.__dict__[s] is not t or t._version != v for (t, v), s in zip(ent[0], _GEOMETRY)):
-            return None
-        return ent[1]
+        return ent[1] if ent is not None and self._current(ent[0], _GEOMETRY) else None
 
     @_cpp.setter
     def _cpp(self, value):
