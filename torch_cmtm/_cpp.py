@@ -22,6 +22,7 @@ from typing import Tuple
 
 import torch
 
+from .model import _GEOMETRY
 
 
 def _load():
@@ -85,8 +86,6 @@ def supports(m, *tensors) -> bool:
 
 def flat_model(m) -> Tuple[torch.Tensor, torch.Tensor]:
     """The packed (ints, reals) of ``m``, built once and cached until a parameter of ``m`` changes."""
-    from .model import _GEOMETRY
-
     return m._cached("cpp_flat", _GEOMETRY, lambda: _pack(m))
 
 

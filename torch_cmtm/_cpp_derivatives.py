@@ -21,7 +21,7 @@ from typing import Optional
 import torch
 
 from . import _cpp
-from .model import Model
+from .model import _GEOMETRY, Model
 
 __all__ = ["available", "fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians", "flat_model"]
 
@@ -55,8 +55,6 @@ def flat_model(model: Model, dtype: torch.dtype):
     loader provides one, else packed here; cached per dtype until a parameter of the model changes."""
     if hasattr(_cpp, "flat_model") and model.M.dtype == dtype and model.M.device.type == "cpu":
         return _cpp.flat_model(model)
-    from .model import _GEOMETRY
-
     return model._cached(("cpp_deriv_flat", dtype), _GEOMETRY, lambda: _pack(model, dtype))
 
 

@@ -328,8 +328,7 @@ class Model:
         """Whether every source tensor is still the one (identity, version counter) in ``stamp``."""
         d = self.__dict__
         for (t, v), s in zip(stamp, sources):
-            cur = d[s]
-            if cur is not t or cur._version != v:
+            if d[s] is not t or t._version != v:
                 return False
         return True
 
