@@ -103,7 +103,7 @@ def test_fuzz_mjcf(path, tmp_path, monkeypatch):
         path = os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "ant.xml")
     with open(path, "rb") as fh:
         data = fh.read()
-    load = lambda b: tc.load_mjcf(b.decode("utf-8", errors="replace").replace("\0", "?") or "<x/>")
+    load = lambda b: tc.load_mjcf(b)
     loaded, errors = _fuzz(load, data, seed=len(path))
     assert loaded > N_CASES // 10 and errors > N_CASES // 10, (loaded, errors)
 

@@ -133,6 +133,11 @@ def test_walk_gymnasium_mjcfs(tmp_path, monkeypatch):
         tried += 1
         model = tc.load_mjcf(mj)
         assert model.nv == mj.nv
+        if "file=" not in open(path, encoding="utf-8").read():  # no files to find: text and bytes load too
+            with open(path, "rb") as fh:
+                data = fh.read()
+            for other in (tc.load_mjcf(data), tc.load_mjcf(data.decode("utf-8"))):
+                assert torch.equal(other.M, model.M) and other.link_names == model.link_names
         sm = tc.MujocoStateMap(model, mj)
         _rigid_body_only(mj)
         g = torch.Generator().manual_seed(k)

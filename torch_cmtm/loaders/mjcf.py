@@ -64,15 +64,22 @@ def _joint_types(mujoco) -> Dict[int, str]:
 
 
 def compile_mjcf(path_or_xml):
-    """``mujoco.MjModel`` from a path, an XML string or an ``MjModel`` (returned as is).
+    """``mujoco.MjModel`` from a path, an XML string (or bytes) or an ``MjModel`` (returned as is).
 
     Raises FileNotFoundError for a missing path and :class:`ModelError` when MuJoCo refuses the model.
     """
     mujoco = _mujoco()
     if isinstance(path_or_xml, mujoco.MjModel):
         return path_or_xml
+    if isinstance(path_or_xml, (bytes, bytearray)):  # the document (MuJoCo reads UTF-8)
+        try:
+            path_or_xml = bytes(path_or_xml).decode("utf-8-sig")
+        except UnicodeDecodeError as e:
+            raise ModelError(f"load_mjcf: the MJCF bytes are not UTF-8: {e}") from None
+        if not path_or_xml.lstrip().startswith("<"):
+            raise ModelError("load_mjcf: the MJCF bytes are not an XML document")
     if not isinstance(path_or_xml, (str, os.PathLike)):
-        raise TypeError(f"load_mjcf: expected a path, MJCF XML text or mujoco.MjModel, got "
+        raise TypeError(f"load_mjcf: expected a path, MJCF XML text or mujoco.MjModel (or the XML as bytes), got "
                         f"{type(path_or_xml).__name__}")
     s = os.fspath(path_or_xml)
     is_xml = s.lstrip().startswith("<")
@@ -134,7 +141,7 @@ def _gravity(mujoco, mj) -> Tuple[float, float, float]:
 
 
 def load_mjcf(path_or_xml, dtype: torch.dtype = torch.float64, sites: bool = True) -> Model:
-    """A :class:`Model` from MJCF (a path, the XML text, or a compiled ``mujoco.MjModel``).
+    """A :class:`Model` from MJCF (a path, the XML text as str or bytes, or a compiled ``mujoco.MjModel``).
 
     The world body is the root link ``"world"``; each MJCF body is a link (``model.link_names``) whose
     frame is MuJoCo's ``xpos``/``xmat``; joints keep their MJCF names (see the module docstring for
