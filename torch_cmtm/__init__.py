@@ -8,8 +8,8 @@ Jacobians and the switches; the subpackages ``costs``, ``optim``, ``trajectory``
 documentation (docs/conventions.md).
 """
 from . import so3, spatial
-from .model import FIXED, FREE, PRISMATIC, REVOLUTE, SPHERICAL, Model, ModelBuilder, ModelError
-from .loaders import MujocoStateMap, load_collision_geometry, load_mjcf, load_urdf
+from .model import FIXED, FREE, PLANAR, PRISMATIC, REVOLUTE, SPHERICAL, Model, ModelBuilder, ModelError
+from .loaders import MujocoStateMap, load_collision_geometry, load_mjcf, load_sdf, load_urdf
 from .api import (FKResult, bias_forces, center_of_mass, external_wrench, forward_kinematics,
                   inverse_dynamics, joint_forces, mass_matrix, zmp)
 from .backend import (get_backend, get_gradient_mode, gradient_mode, set_backend, set_gradient_mode,
@@ -24,8 +24,9 @@ __version__ = "0.1.0"
 
 __all__ = [
     # models and loaders
-    "Model", "ModelBuilder", "ModelError", "load_urdf", "load_mjcf", "MujocoStateMap",
-    "FIXED", "REVOLUTE", "PRISMATIC", "SPHERICAL", "FREE",
+    "Model", "ModelBuilder", "ModelError", "load_urdf", "load_sdf", "load_mjcf", "MujocoStateMap",
+    "load_collision_geometry",
+    "FIXED", "REVOLUTE", "PRISMATIC", "SPHERICAL", "FREE", "PLANAR",
     # kinematics and dynamics
     "FKResult", "forward_kinematics", "inverse_dynamics", "joint_forces", "external_wrench", "zmp",
     "center_of_mass", "mass_matrix", "bias_forces",
