@@ -292,21 +292,7 @@ def _urdfs():
 
 
 def _tc_model(path):
-    try:
-        return tc.load_urdf(path)
-    except tc.ModelError:  # XML declarations: read by the lenient loader of another branch
-        with open(path, encoding="utf-8") as fh:
-            txt = re.sub(r"^\s*<\?xml[^>]*\?>", "", fh.read().lstrip("\ufeff"))
-        try:
-            return tc.load_urdf(txt)
-        except tc.ModelError:  # materials with textures, transmissions: the link tree alone names the links
-            root = ET.fromstring(txt)
-            b = tc.ModelBuilder()
-            for link in root.findall("link"):
-                b.add_link(link.get("name"))
-            for j in root.findall("joint"):
-                b.add_joint(j.get("name"), "fixed", j.find("parent").get("link"), j.find("child").get("link"))
-            return b.build()
+    return tc.load_urdf(path)
 
 
 def _pin_shape_in_link(pm, go):
@@ -400,7 +386,7 @@ def _write_robot(tmp_path, geometry, name="r.urdf", mesh=True):
 
 def test_relative_and_file_paths_scale_and_inputs(tmp_path):
     p, xml = _write_robot(tmp_path, '<mesh filename="meshes/b.stl" scale="1 2 -1"/>')
-    m = tc.load_urdf(re.sub(r"^<\?xml[^>]*\?>", "", xml))
+    m = tc.load_urdf(xml)
     (ob,) = tc.load_collision_geometry(p, m)["base"]
     R = tc.loaders.urdf.rpy_to_matrix([0, 0, 0.5])
     corners = np.array([[x, y, z] for x in (-0.1, 0.1) for y in (-0.4, 0.4) for z in (-0.3, 0.3)]) @ R.T + [0.1, 0, 0]
@@ -426,13 +412,13 @@ def test_relative_and_file_paths_scale_and_inputs(tmp_path):
     ('<plane normal="0 0 1"/>', r"link 'base'.*unsupported geometry <plane>"),
     ('<box size="0.1 -1 0.1"/>', r"link 'base'.*box size must be > 0"),
     ('<sphere radius="nan"/>', r"link 'base'.*sphere radius"),
-    ('<cylinder radius="0.1"/>', r"link 'base'.*cylinder length is missing"),
+    ('<cylinder radius="0.1"/>', r"link 'base'.*cylinder length: missing"),
     ('', r"link 'base'.*one <geometry> with one shape"),
     ('<mesh filename="meshes/b.stl" scale="1 0 1"/>', r"link 'base'.*scale has a zero"),
 ])
 def test_errors_name_file_and_link(tmp_path, geometry, match):
     p, _ = _write_robot(tmp_path, geometry)
-    m = tc.load_urdf(re.sub(r"^<\?xml[^>]*\?>", "", _write_robot(tmp_path, '<sphere radius="1"/>', "ok.urdf")[1]))
+    m = tc.load_urdf(_write_robot(tmp_path, '<sphere radius="1"/>', "ok.urdf")[1])
     with pytest.raises(tc.ModelError, match=match):
         tc.load_collision_geometry(p, m)
 
@@ -440,7 +426,7 @@ def test_errors_name_file_and_link(tmp_path, geometry, match):
 def test_errors_unreadable_mesh_model_mismatch_and_inputs(tmp_path, panda):
     p, xml = _write_robot(tmp_path, '<mesh filename="meshes/bad.stl"/>')
     (tmp_path / "meshes" / "bad.stl").write_bytes(b"solid x\nthis is not an stl\n")
-    m = tc.load_urdf(re.sub(r"^<\?xml[^>]*\?>", "", xml))
+    m = tc.load_urdf(xml)
     with pytest.raises(tc.ModelError, match=r"mesh '.*bad.stl' of link 'base'"):
         tc.load_collision_geometry(p, m)
     with pytest.raises(ValueError, match=r"link 'base' of the file is not a link of model"):
@@ -475,7 +461,7 @@ def test_collada_without_pycollada_is_a_clear_error(tmp_path, monkeypatch):
 
     dae = os.path.join(ERD, "kinova_description", "meshes", "base.dae")
     p, xml = _write_robot(tmp_path, f'<mesh filename="file://{dae}"/>', mesh=False)
-    m = tc.load_urdf(re.sub(r"^<\?xml[^>]*\?>", "", xml))
+    m = tc.load_urdf(xml)
     assert tc.load_collision_geometry(p, m)["base"][0].kind == "mesh"
     monkeypatch.setitem(sys.modules, "collada", None)  # as if pycollada were not installed
     with pytest.raises(tc.ModelError, match=r"cannot read mesh '.*base.dae' of link 'base'.*pip install pycollada"):

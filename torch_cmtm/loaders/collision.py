@@ -31,14 +31,13 @@ from __future__ import annotations
 
 import os
 import re
-import xml.etree.ElementTree as ET
 from typing import Dict, Iterable, List, Optional, Sequence
 
 import numpy as np
 
 from ..costs.geometry import Box, Capsule, Cylinder, HalfSpace, Mesh, Obstacle, Sphere
 from ..model import Model, ModelError
-from .urdf import rpy_to_matrix
+from ._xml import Numbers, parse_root, read_source, rpy_to_matrix
 
 __all__ = ["load_collision_geometry", "resolve_mesh_path"]
 
@@ -132,51 +131,18 @@ def _mesh_shape(tm, name: str) -> Mesh:
 
 
 # ------------------------------------------------------------------------------------------------ URDF --
-def _floats(text: Optional[str], n: int, what: str, default=None) -> np.ndarray:
-    if text is None:
-        if default is None:
-            raise ModelError(f"load_collision_geometry: {what} is missing")
-        return np.asarray(default, dtype=np.float64)
-    try:
-        v = np.array([float(x) for x in text.split()], dtype=np.float64)
-    except ValueError:
-        raise ModelError(f"load_collision_geometry: {what} = {text!r} is not {n} numbers") from None
-    if v.shape != (n,) or not np.isfinite(v).all():
-        raise ModelError(f"load_collision_geometry: {what} = {text!r} is not {n} finite numbers")
+_WHO = "load_collision_geometry"
+
+
+def _positive(num: Numbers, el, attr: str, what: str) -> float:
+    v = num.scalar(el.get(attr), f"{what} {attr}")
+    if v <= 0:
+        raise num.error(f"{what} {attr}", f"must be > 0, got {v}")
     return v
 
 
-def _positive(el, attr: str, what: str) -> float:
-    v = _floats(el.get(attr), 1, f"{what} {attr}")[0]
-    if v <= 0:
-        raise ModelError(f"load_collision_geometry: {what} {attr} must be > 0, got {v}")
-    return float(v)
-
-
-def _read_xml(path_or_xml):
-    """(root element, file path or None) of URDF or MJCF input (path, str or bytes)."""
-    if isinstance(path_or_xml, bytes):
-        data, path = path_or_xml, None
-    elif isinstance(path_or_xml, (str, os.PathLike)):
-        s = os.fspath(path_or_xml)
-        if s.lstrip("\ufeff \t\r\n").startswith("<"):
-            data, path = s.lstrip("\ufeff").encode("utf-8"), None
-            data = re.sub(rb"^\s*<\?xml[^>]*\?>", b"", data, count=1)  # the text is already decoded
-        else:
-            if not os.path.isfile(s):
-                raise FileNotFoundError(f"load_collision_geometry: no such file {s!r} (pass a path or the XML text)")
-            with open(s, "rb") as fh:
-                data, path = fh.read(), s
-    else:
-        raise TypeError(f"load_collision_geometry: expected a path, XML text, bytes or mujoco.MjModel, got "
-                        f"{type(path_or_xml).__name__}")
-    try:
-        return ET.fromstring(data), path
-    except ET.ParseError as e:
-        raise ModelError(f"load_collision_geometry: malformed XML in {path or 'XML text'}: {e}") from None
-
-
-def _urdf_shapes(root, path, model: Model, package_dirs) -> Dict[str, List[Obstacle]]:
+def _urdf_shapes(root, source, model: Model, package_dirs) -> Dict[str, List[Obstacle]]:
+    path, num = source.path, Numbers(_WHO, source.label)
     out: Dict[str, List[Obstacle]] = {n: [] for n in model.link_names}
     base_dir = os.path.dirname(os.path.abspath(path)) if path else None
     cache: Dict[str, object] = {}
@@ -199,8 +165,8 @@ def _urdf_shapes(root, path, model: Model, package_dirs) -> Dict[str, List[Obsta
             cname = col.get("name")
             where = f"link {lname!r} (collision {k}{', ' + repr(col.get('name')) if col.get('name') else ''})"
             o = col.find("origin")
-            R = rpy_to_matrix(_floats(None if o is None else o.get("rpy"), 3, f"{where} origin rpy", (0, 0, 0)))
-            p = _floats(None if o is None else o.get("xyz"), 3, f"{where} origin xyz", (0, 0, 0))
+            R = rpy_to_matrix(num.vector(None if o is None else o.get("rpy"), 3, f"{where} origin rpy", (0, 0, 0)))
+            p = num.vector(None if o is None else o.get("xyz"), 3, f"{where} origin xyz", (0, 0, 0))
             geo = col.find("geometry")
             kids = [] if geo is None else list(geo)
             kids = [c for c in kids if isinstance(c.tag, str)]
@@ -209,14 +175,14 @@ def _urdf_shapes(root, path, model: Model, package_dirs) -> Dict[str, List[Obsta
                                  f"found {len(kids)}")
             g = kids[0]
             if g.tag == "box":
-                size = _floats(g.get("size"), 3, f"{where} box size")
+                size = num.vector(g.get("size"), 3, f"{where} box size")
                 if (size <= 0).any():
                     raise ModelError(f"load_collision_geometry: {where} box size must be > 0, got {size.tolist()}")
                 ob = Box(p, size / 2, R)
             elif g.tag == "sphere":
-                ob = Sphere(p, _positive(g, "radius", f"{where} sphere"))
+                ob = Sphere(p, _positive(num, g, "radius", f"{where} sphere"))
             elif g.tag in ("cylinder", "capsule"):
-                r, L = _positive(g, "radius", f"{where} {g.tag}"), _positive(g, "length", f"{where} {g.tag}")
+                r, L = _positive(num, g, "radius", f"{where} {g.tag}"), _positive(num, g, "length", f"{where} {g.tag}")
                 a, b = p - R[:, 2] * L / 2, p + R[:, 2] * L / 2
                 capsule = g.tag == "capsule" or (cname is not None and cname in as_capsule)
                 ob = Capsule(a, b, r) if capsule else Cylinder(a, b, r)
@@ -224,7 +190,7 @@ def _urdf_shapes(root, path, model: Model, package_dirs) -> Dict[str, List[Obsta
                 fn = g.get("filename")
                 if not fn:
                     raise ModelError(f"load_collision_geometry: {where} mesh has no filename")
-                scale = _floats(g.get("scale"), 3, f"{where} mesh scale", (1, 1, 1))
+                scale = num.vector(g.get("scale"), 3, f"{where} mesh scale", (1, 1, 1))
                 if (scale == 0).any():
                     raise ModelError(f"load_collision_geometry: {where} mesh scale has a zero: {scale.tolist()}")
                 f = resolve_mesh_path(fn, base_dir, package_dirs)
@@ -346,9 +312,11 @@ def load_collision_geometry(path_or_xml, model: Model, package_dirs: Optional[Se
         mujoco = None
     if mujoco is not None and isinstance(path_or_xml, mujoco.MjModel):
         return _mjcf_shapes(path_or_xml, model, groups, ellipsoid)
-    root, path = _read_xml(path_or_xml)
+    source = read_source(path_or_xml, _WHO)
+    root = parse_root(source, _WHO)
+    path = source.path
     if root.tag == "robot":
-        return _urdf_shapes(root, path, model, package_dirs)
+        return _urdf_shapes(root, source, model, package_dirs)
     if root.tag == "mujoco":
         from .mjcf import compile_mjcf
 
@@ -356,5 +324,5 @@ def load_collision_geometry(path_or_xml, model: Model, package_dirs: Optional[Se
         if isinstance(src, bytes):  # MuJoCo compiles text or paths
             src = src.decode("utf-8-sig")
         return _mjcf_shapes(compile_mjcf(src), model, groups, ellipsoid)
-    raise ModelError(f"load_collision_geometry: {path or 'XML text'} is neither URDF (<robot>) nor MJCF "
+    raise ModelError(f"load_collision_geometry: {source.label} is neither URDF (<robot>) nor MJCF "
                      f"(<mujoco>): root element <{root.tag}>")
