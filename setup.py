@@ -7,8 +7,8 @@ build. Install the CPU torch first, then build against it without build isolatio
     pip install --no-build-isolation -e .            # or: pip install --no-build-isolation -e .[test]
 
 ``TORCH_CMTM_NO_EXT=1`` skips the extension (pure-torch install); ``MAX_JOBS`` bounds the parallel
-compile jobs (default 2); ``TORCH_CMTM_VARIANTS=avx2`` (or ``portable``) builds only one of the two
-variants, for quicker development builds.
+compile jobs (default 2); ``TORCH_CMTM_VARIANTS=avx2`` (or ``portable``, ``avx512``, comma-separated)
+builds only some of the variants, for quicker development builds.
 """
 import glob
 import os
@@ -32,13 +32,17 @@ def _ext_modules():
     os.environ.setdefault("MAX_JOBS", "2")
     sources = sorted(os.path.relpath(p, HERE) for p in glob.glob(os.path.join(HERE, "csrc", "*.cpp")))
     common = ["-O3", "-g0", "-fopenmp", "-fno-math-errno"]
-    # The same sources twice: a portable build, and one with AVX2 + FMA that torch_cmtm/_cpp.py loads
-    # instead when torch reports the CPU capable of it (only one of the two is ever imported).
-    variants = (("portable", "torch_cmtm._C", []), ("avx2", "torch_cmtm._C_avx2", ["-mavx2", "-mfma"]))
-    wanted = os.environ.get("TORCH_CMTM_VARIANTS", "portable,avx2").split(",")
+    # The same sources three times: a portable build (scalar kernels), one with AVX2 + FMA (4 / 8 lanes of
+    # float64 / float32, csrc/lanes.h) and one with AVX-512 (8 / 16 lanes); torch_cmtm/_cpp.py loads the
+    # widest that torch reports the CPU capable of (only one of them is ever imported).
+    variants = (("portable", "torch_cmtm._C", []), ("avx2", "torch_cmtm._C_avx2", ["-mavx2", "-mfma"]),
+                ("avx512", "torch_cmtm._C_avx512", ["-mavx512f", "-mavx512dq", "-mavx512vl", "-mavx512bw", "-mfma",
+                                                    "-mprefer-vector-width=512"]))
+    wanted = os.environ.get("TORCH_CMTM_VARIANTS", "portable,avx2,avx512").split(",")
     unknown = set(wanted) - {v[0] for v in variants}
     if unknown:
-        raise RuntimeError(f"TORCH_CMTM_VARIANTS: unknown variant(s) {sorted(unknown)} (known: portable, avx2)")
+        raise RuntimeError(f"TORCH_CMTM_VARIANTS: unknown variant(s) {sorted(unknown)} "
+                           "(known: portable, avx2, avx512)")
     exts = [CppExtension(name=name, sources=sources, include_dirs=[os.path.join(HERE, "csrc")],
                          extra_compile_args=common + flags, extra_link_args=["-fopenmp"])
             for key, name, flags in variants if key in wanted]

@@ -1,24 +1,25 @@
-// Python bindings of torch_cmtm._C. The wrappers in torch_cmtm/_cpp.py flatten batch dimensions,
-// pack the model once (model._cpp) and rebuild the NamedTuples.
+// The Python module object of the extension (torch_cmtm._C, or a CPU-specific build of it such as
+// torch_cmtm._C_avx2). Importing it runs the static registrations of every kernel as a torch custom
+// operator (TORCH_LIBRARY_FRAGMENT in each csrc/*.cpp): torch.ops.torch_cmtm.* is the only binding
+// mechanism; this module itself defines no functions.
 #include <torch/extension.h>
+#include <torch/library.h>
 
 #include "flat_model.h"
-#include "ops.h"
+
+namespace tcm {
+namespace {
+
+// Validates a packed model once, when torch_cmtm/_cpp.py packs it (flat_model.h).
+void check_model(const at::Tensor& ints, const at::Tensor& reals) { check_flat_model(ints, reals); }
+
+}  // namespace
+}  // namespace tcm
+
+TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) { m.def("check_model(Tensor ints, Tensor reals) -> ()"); }
+
+TORCH_LIBRARY_IMPL(torch_cmtm, CPU, m) { m.impl("check_model", &tcm::check_model); }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
-  mod.doc() = "torch_cmtm C++ kernels: batched CMTM forward kinematics, inverse dynamics and CRBA";
-  mod.def("check_model", &tcm::check_flat_model, "Validate a flattened model (ints, reals)");
-  mod.def("forward", &tcm::forward, "Body states (and forces) of the CMTM recursion", pybind11::arg("ints"),
-          pybind11::arg("reals"), pybind11::arg("q"), pybind11::arg("qd"), pybind11::arg("qdd"),
-          pybind11::arg("base_acc"), pybind11::arg("with_forces"));
-  mod.def("link_kinematics", &tcm::link_kinematics, "Link poses, twists and accelerations",
-          pybind11::arg("ints"), pybind11::arg("reals"), pybind11::arg("q"), pybind11::arg("qd"),
-          pybind11::arg("qdd"));
-  mod.def("rnea", &tcm::rnea, "Fused inverse dynamics tau (N, nv)", pybind11::arg("ints"), pybind11::arg("reals"),
-          pybind11::arg("q"), pybind11::arg("qd"), pybind11::arg("qdd"), pybind11::arg("base_acc"));
-  mod.def("external_wrench", &tcm::external_wrench, "External wrench F_ex (N, 6), Eq. 39", pybind11::arg("ints"),
-          pybind11::arg("reals"), pybind11::arg("q"), pybind11::arg("qd"), pybind11::arg("qdd"),
-          pybind11::arg("base_acc"));
-  mod.def("mass_matrix", &tcm::mass_matrix, "Joint-space inertia matrix (N, nv, nv) by CRBA",
-          pybind11::arg("ints"), pybind11::arg("reals"), pybind11::arg("q"));
+  mod.doc() = "torch_cmtm C++ kernels, registered as torch.ops.torch_cmtm.* when this module is imported";
 }

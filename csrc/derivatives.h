@@ -1,7 +1,7 @@
 // Per-sample steps of the CMTM Jacobian recursions (seed section 2.3, Eqs. 24-35, and 3.2, Eqs. 36-42),
 // the C++ twins of torch_cmtm/algorithms/derivatives.py (whose docstring has the derivation). Everything
-// here is allocation-free fixed-size 3/6-vector arithmetic on one sample; vjp.cpp and jacobians.cpp add
-// the batch loops and the tensor checks.
+// here is allocation-free fixed-size 3/6-vector arithmetic on one sample or one block of lanes (the value
+// type V of lanes.h); vjp.cpp and jacobians.cpp add the batch loops and the tensor checks.
 //
 // Inputs per sample are the saved forward states (kinematics.BodyStates): Rr, pr (relative pose
 // A_b^{p(b)}, so B_b = A^-1), vp = B_b v_p, ap = B_b dv_p, and v; and the joint forces fj = f_b^{p(b)}.
@@ -9,33 +9,35 @@
 // B^T h = transform_force(Rr, pr, h) (so a row vector r times B is transform_force applied to r^T).
 #pragma once
 
-#include <torch/extension.h>
+#include <ATen/core/Tensor.h>
+#include <c10/util/Exception.h>
 
 #include <string>
 #include <vector>
 
 #include "flat_model.h"
+#include "lanes.h"
 #include "recursion.h"
 #include "small_matrix.h"
 
 namespace tcm {
 namespace der {
 
-// Joint twist vj_b = K_b qd_b (zero for a fixed joint).
-template <typename T>
-inline void joint_twist(const FlatModel<T>& m, int64_t b, const T* qd, T* vj) {
+// Joint twist vj_b = K_b qd_b (zero for a fixed joint); qd is the sample's (or block's) full nv vector.
+template <typename S, typename V>
+inline void joint_twist(const FlatModel<S>& m, int64_t b, const V* qd, V* vj) {
   if (m.nqj[b]) K_times(m, b, qd + m.q_start[b], vj); else sm::zero6(vj);
 }
 
-// Column i of K_b (a unit joint-space vector through Eq. 22's K_b).
-template <typename T>
-inline void K_col(const FlatModel<T>& m, int64_t b, int i, T* k) {
-  T e[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
-  e[i] = T(1);
+// Column i of K_b (a unit joint-space vector through Eq. 22's K_b): a model constant.
+template <typename S>
+inline void K_col(const FlatModel<S>& m, int64_t b, int i, S* k) {
+  S e[6] = {S(0), S(0), S(0), S(0), S(0), S(0)};
+  e[i] = S(1);
   K_times(m, b, e, k);
 }
 
-template <typename T> inline T dot6(const T* a, const T* b) {
+template <typename A, typename B> inline auto dot6(const A* a, const B* b) {
   return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3] + a[4] * b[4] + a[5] * b[5];
 }
 
@@ -44,19 +46,19 @@ template <typename T> inline T dot6(const T* a, const T* b) {
 // U_b = r_b + sum_c U_c X^_c (Eq. 25 transposed), and U_b J_(b,b) (Eq. 27) is written to gq, gqd, gqdd
 // (nv each). kAlpha = false treats ua as zero (dynamics: the alpha block of H of Eqs. 19-20 is zero).
 // extra (nb x 6, may be null) adds K_b^T extra_b to gq (the [f ^.] term of Eq. 32).
-template <typename T, bool kAlpha>
-inline void state_sweep(const FlatModel<T>& m, const T* Rr, const T* pr, const T* vp, const T* ap, const T* qd,
-                        T* ua, T* uv, T* uacc, const T* extra, T* gq, T* gqd, T* gqdd) {
+template <typename V, bool kAlpha, typename S>
+inline void state_sweep(const FlatModel<S>& m, const V* Rr, const V* pr, const V* vp, const V* ap, const V* qd,
+                        V* ua, V* uv, V* uacc, const V* extra, V* gq, V* gqd, V* gqdd) {
   for (int64_t b = m.nb - 1; b >= 0; --b) {
-    const T *vpb = vp + 6 * b, *apb = ap + 6 * b;
-    T *uab = kAlpha ? ua + 6 * b : nullptr, *uvb = uv + 6 * b, *uaccb = uacc + 6 * b;
-    T vj[6], c1[6], w[6];
+    const V *vpb = vp + 6 * b, *apb = ap + 6 * b;
+    V *uab = kAlpha ? ua + 6 * b : nullptr, *uvb = uv + 6 * b, *uaccb = uacc + 6 * b;
+    V vj[6], c1[6], w[6];
     joint_twist(m, b, qd, vj);
     sm::cross_force_dual(vj, uaccb, c1);
     for (int i = 0; i < 6; ++i) w[i] = uvb[i] - c1[i];  // U_v - [vj .]^T U_a: the d v row of U X^
     if (m.nqj[b]) {
       const int64_t s = m.q_start[b];
-      T tq[6], cu[6], c2[6], c3[6];
+      V tq[6], cu[6], c2[6], c3[6];
       sm::cross_force_dual(vpb, uaccb, cu);
       sm::cross_force_dual(vpb, w, c2);   // [vp .]^T (U_v - [vj .]^T U_a)
       sm::cross_force_dual(apb, uaccb, c3);
@@ -72,7 +74,7 @@ inline void state_sweep(const FlatModel<T>& m, const T* Rr, const T* pr, const T
     }
     const int64_t par = m.parent[b];
     if (par >= 0) {
-      const T *R = Rr + 9 * b, *p = pr + 3 * b;
+      const V *R = Rr + 9 * b, *p = pr + 3 * b;
       if (kAlpha) sm::add_transform_force(R, p, uab, ua + 6 * par);
       sm::add_transform_force(R, p, w, uv + 6 * par);
       sm::add_transform_force(R, p, uaccb, uacc + 6 * par);
@@ -83,9 +85,9 @@ inline void state_sweep(const FlatModel<T>& m, const T* Rr, const T* pr, const T
 // ---- 6x6 helpers for the full Jacobians (row-major) ---------------------------------------------------
 
 // O = B^T X B for B = A(pr, Rr)^-1: columns through transform_force, then rows.
-template <typename T>
-inline void congruence(const T* R, const T* p, const T* X, T* O) {
-  T Y[36], col[6], t[6];
+template <typename V>
+inline void congruence(const V* R, const V* p, const V* X, V* O) {
+  V Y[36], col[6], t[6];
   for (int c = 0; c < 6; ++c) {
     for (int r = 0; r < 6; ++r) col[r] = X[6 * r + c];
     sm::transform_force(R, p, col, t);
@@ -95,8 +97,8 @@ inline void congruence(const T* R, const T* p, const T* X, T* O) {
 }
 
 // o = X^T k (row vector k^T X)
-template <typename T>
-inline void mtv6(const T* X, const T* k, T* o) {
+template <typename A, typename B, typename O>
+inline void mtv6(const A* X, const B* k, O* o) {
   for (int c = 0; c < 6; ++c)
     o[c] = X[c] * k[0] + X[6 + c] * k[1] + X[12 + c] * k[2] + X[18 + c] * k[3] + X[24 + c] * k[4] + X[30 + c] * k[5];
 }

@@ -1,7 +1,7 @@
 // Flattened robot model for the C++ kernels of torch_cmtm.
 //
-// The Python side (torch_cmtm/_cpp.py::flat_model) packs a torch_cmtm.Model once into two contiguous
-// 1-D tensors, cached on the model as ``model._cpp``:
+// The Python side (torch_cmtm/_cpp.py::packed) packs a torch_cmtm.Model once into two contiguous
+// 1-D tensors, cached on the model as ``model._cpp`` (the only packing; every kernel takes it):
 //
 //   ints  (int64):  [nb, nv, nl, parent[nb], jtype[nb], q_start[nb], nqj[nb], link_body[nl]]
 //   reals (model dtype): per body  R0 (3x3 row-major) | p0 (3) | axis (3) | M (6x6 row-major, Eq. 16)

@@ -13,7 +13,9 @@
 //   columns: Y_b = H^_b J_(b,b) - [f_b^{p(b)} ^.] K_b [E 0 0] (Eq. 32) for b's dofs, descendant columns
 //            pushed up through B_c^T; tau of b from its descendants is K_b^T times them;
 //   world:   F_ex = sum over roots B_b^T (columns of the root), Eq. (39, 41).
+#include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
 #include <torch/library.h>
 
 #include <cstring>
@@ -21,6 +23,7 @@
 #include <vector>
 
 #include "derivatives.h"
+#include "lanes.h"
 #include "recursion.h"
 
 namespace tcm {
@@ -38,11 +41,12 @@ namespace {
 // those: every push of the level-by-level recursion collapses into one transform per dof.
 
 // World inertia A^-T M A^-1 for A = A(p, R) from the structured M = [[m E, -[mc x]], [[mc x], I_O]].
-template <typename T>
-inline void world_inertia(const T* M, const T* R, const T* p, T* O) {
-  const T mass = M[0];
-  const T mc[3] = {-M[6 * 4 + 2], M[6 * 3 + 2], -M[6 * 3 + 1]};  // M21 = [mc x]
-  T I[9], RI[9], Iw[9], y[3];
+template <typename S, typename V>
+inline void world_inertia(const S* M, const V* R, const V* p, V* O) {
+  const S mass = M[0];
+  const S mc[3] = {-M[6 * 4 + 2], M[6 * 3 + 2], -M[6 * 3 + 1]};  // M21 = [mc x]
+  S I[9];
+  V RI[9], Iw[9], y[3];
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) I[3 * i + j] = M[6 * (3 + i) + 3 + j];
   sm::mm3(R, I, RI);
@@ -50,31 +54,33 @@ inline void world_inertia(const T* M, const T* R, const T* p, T* O) {
     for (int j = 0; j < 3; ++j) Iw[3 * i + j] = RI[3 * i] * R[3 * j] + RI[3 * i + 1] * R[3 * j + 1] + RI[3 * i + 2] * R[3 * j + 2];
   sm::mv3(R, mc, y);  // R mc
   // I_W = R I R^T - m [p x]^2 - [p x][y x] - [y x][p x];  [a x][b x] = b a^T - (a.b) E
-  const T pp = sm::dot3(p, p), py = sm::dot3(p, y);
+  const V pp = sm::dot3(p, p), py = sm::dot3(p, y);
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j)
-      Iw[3 * i + j] += -mass * (p[j] * p[i] - (i == j ? pp : T(0))) - (y[i] * p[j] - (i == j ? py : T(0))) -
-                       (p[i] * y[j] - (i == j ? py : T(0)));
-  T c[3] = {y[0] + mass * p[0], y[1] + mass * p[1], y[2] + mass * p[2]};  // m c^W
-  const T C[9] = {T(0), -c[2], c[1], c[2], T(0), -c[0], -c[1], c[0], T(0)};
+      Iw[3 * i + j] += -mass * (p[j] * p[i] - (i == j ? pp : V{})) - (y[i] * p[j] - (i == j ? py : V{})) -
+                       (p[i] * y[j] - (i == j ? py : V{}));
+  V c[3] = {y[0] + mass * p[0], y[1] + mass * p[1], y[2] + mass * p[2]};  // m c^W
+  const V C[9] = {V{}, -c[2], c[1], c[2], V{}, -c[0], -c[1], c[0], V{}};
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) {
-      O[6 * i + j] = i == j ? mass : T(0);
+      O[6 * i + j] = sm::lift<V>(i == j ? mass : S(0));
       O[6 * i + 3 + j] = -C[3 * i + j];
       O[6 * (3 + i) + j] = C[3 * i + j];
       O[6 * (3 + i) + 3 + j] = Iw[3 * i + j];
     }
 }
 
-template <typename T>
-void dynamics_jacobians_sample(const FlatModel<T>& m, const int64_t* vend, const T* Rw, const T* pw, const T* v,
-                               const T* vp, const T* ap, const T* fj, const T* qd, T* Mg, T* Dg, T* Row, T* Sw,
-                               T* Col, T* out, T* wr) {
+// One sample (or block of lanes): out (3, nv, nv) and wr (3, 6, nv) from the world poses Rw, pw, twists v,
+// parent motion vp, ap and joint forces fj; Mg, Dg (36 nb), Row (12 nv), Sw (6 nv), Col (18 nv) are scratch.
+template <typename S, typename V>
+void dynamics_jacobians_sample(const FlatModel<S>& m, const int64_t* vend, const V* Rw, const V* pw, const V* v,
+                               const V* vp, const V* ap, const V* fj, const V* qd, V* Mg, V* Dg, V* Row, V* Sw,
+                               V* Col, V* out, V* wr) {
   const int64_t nb = m.nb, nv = m.nv, nn = nv * nv;
-  std::memset(out, 0, sizeof(T) * 3 * nn);
+  for (int64_t i = 0; i < 3 * nn; ++i) out[i] = V{};
   for (int64_t b = 0; b < nb; ++b) {  // per-body world terms of G
-    const T *R = Rw + 9 * b, *p = pw + 3 * b;
-    T *Mgb = Mg + 36 * b, *Dgb = Dg + 36 * b, vw[6], h[6], e[6], c1[6], Mc[6], Cc[36];
+    const V *R = Rw + 9 * b, *p = pw + 3 * b;
+    V *Mgb = Mg + 36 * b, *Dgb = Dg + 36 * b, vw[6], h[6], c1[6], Mc[6], Cc[36];
     world_inertia(m.M(b), R, p, Mgb);
     sm::transform_motion(R, p, v + 6 * b, vw);
     sm::mv6(Mgb, vw, h);
@@ -84,22 +90,22 @@ void dynamics_jacobians_sample(const FlatModel<T>& m, const int64_t* vend, const
       for (int r = 0; r < 6; ++r) Cc[6 * r + i] = c1[r];
     }
     for (int i = 0; i < 6; ++i) {
-      sm::zero6(e);
-      e[i] = T(1);
+      S e[6] = {S(0), S(0), S(0), S(0), S(0), S(0)};
+      e[i] = S(1);
       sm::cross_force_dual(e, h, c1);  // column i of [h ^.]
       for (int r = 0; r < 6; ++r) Dgb[6 * r + i] = -(c1[r] + Cc[6 * r + i] + Cc[6 * i + r]);
     }
   }
   for (int64_t b = nb - 1; b >= 0; --b) {
     const int64_t s = m.q_start[b], n = m.nqj[b], ve = vend[b], par = m.parent[b];
-    T *Mgb = Mg + 36 * b, *Dgb = Dg + 36 * b;
-    const T *R = Rw + 9 * b, *p = pw + 3 * b;
+    V *Mgb = Mg + 36 * b, *Dgb = Dg + 36 * b;
+    const V *R = Rw + 9 * b, *p = pw + 3 * b;
     if (n) {
-      T vj[6], fw[6];
+      V vj[6], fw[6];
       der::joint_twist(m, b, qd, vj);
       sm::transform_force(R, p, fj + 6 * b, fw);
       for (int i = 0; i < n; ++i) {  // world axes and world rows S^T G
-        T k[6];
+        S k[6];
         const int64_t col = s + i;
         der::K_col(m, b, i, k);
         sm::transform_motion(R, p, k, Sw + 6 * col);
@@ -108,46 +114,47 @@ void dynamics_jacobians_sample(const FlatModel<T>& m, const int64_t* vend, const
       }
       for (int i = 0; i < n; ++i) {
         const int64_t col = s + i;
-        T k[6], vk[6], ak[6], t[6], ja[6], x[6];
+        S k[6];
+        V vk[6], ak[6], t[6], ja[6], x[6];
         der::K_col(m, b, i, k);
-        const T* S = Sw + 6 * col;
+        const V* Sc = Sw + 6 * col;
         sm::cross_motion(vp + 6 * b, k, vk);  // J_v of dq: [vp .] K
         sm::cross_motion(ap + 6 * b, k, ak);
         sm::cross_motion(vj, vk, t);
         sm::cross_motion(v + 6 * b, vk, x);
         for (int r = 0; r < 6; ++r) ja[r] = ak[r] - t[r] + x[r];  // J_a + [v .] J_v
-        T cq_v[6], cq_a[6], cd_a[6];
+        V cq_v[6], cq_a[6], cd_a[6];
         sm::transform_motion(R, p, vk, cq_v);   // also the dqd column's J_a
         sm::transform_motion(R, p, ja, cq_a);
         sm::cross_motion(v + 6 * b, k, x);
         for (int r = 0; r < 6; ++r) x[r] += vk[r];
         sm::transform_motion(R, p, x, cd_a);    // dqd: A (J_a + [v .] K), J_a = [vp .] K
         for (int64_t j = s; j < ve; ++j) {  // tau_j, j in the subtree: world row . world column
-          const T *rv = Row + 12 * j, *ra = rv + 6;
+          const V *rv = Row + 12 * j, *ra = rv + 6;
           out[j * nv + col] = der::dot6(rv, cq_v) + der::dot6(ra, cq_a);
-          out[nn + j * nv + col] = der::dot6(rv, S) + der::dot6(ra, cd_a);
-          out[2 * nn + j * nv + col] = der::dot6(ra, S);
+          out[nn + j * nv + col] = der::dot6(rv, Sc) + der::dot6(ra, cd_a);
+          out[2 * nn + j * nv + col] = der::dot6(ra, Sc);
         }
         for (int64_t kk = s + n; kk < ve; ++kk) {  // tau of b from descendant columns
-          out[col * nv + kk] = der::dot6(S, Col + 18 * kk);
-          out[nn + col * nv + kk] = der::dot6(S, Col + 18 * kk + 6);
-          out[2 * nn + col * nv + kk] = der::dot6(S, Col + 18 * kk + 12);
+          out[col * nv + kk] = der::dot6(Sc, Col + 18 * kk);
+          out[nn + col * nv + kk] = der::dot6(Sc, Col + 18 * kk + 6);
+          out[2 * nn + col * nv + kk] = der::dot6(Sc, Col + 18 * kk + 12);
         }
         // A^-T Y = G cW - [S .]^T f^W (the [f ^.] term of Eq. 32)
-        T d1[6], d2[6], cf[6];
-        T* Y = Col + 18 * col;
+        V d1[6], d2[6], cf[6];
+        V* Y = Col + 18 * col;
         sm::mv6(Dgb, cq_v, d1);
         sm::mv6(Mgb, cq_a, d2);
-        sm::cross_force_dual(S, fw, cf);
+        sm::cross_force_dual(Sc, fw, cf);
         for (int r = 0; r < 6; ++r) Y[r] = d1[r] + d2[r] - cf[r];
-        sm::mv6(Dgb, S, d1);
+        sm::mv6(Dgb, Sc, d1);
         sm::mv6(Mgb, cd_a, d2);
         for (int r = 0; r < 6; ++r) Y[6 + r] = d1[r] + d2[r];
-        sm::mv6(Mgb, S, Y + 12);
+        sm::mv6(Mgb, Sc, Y + 12);
       }
     }
     if (par >= 0) {
-      T *Mgp = Mg + 36 * par, *Dgp = Dg + 36 * par;
+      V *Mgp = Mg + 36 * par, *Dgp = Dg + 36 * par;
       for (int r = 0; r < 36; ++r) {
         Mgp[r] += Mgb[r];
         Dgp[r] += Dgb[r];
@@ -178,26 +185,29 @@ void dynamics_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* Rw, co
   });
 }
 
-// rnea_jacobians: the same from the inputs (q, qd, qdd, base_acc): each sample's forward states
-// (world poses, twists, parent motion, joint forces) are computed into a per-chunk scratch first
-// (forward_sample of recursion.h), so no per-body state tensor is materialised.
+// rnea_jacobians: the same from the inputs (q, qd, qdd, base_acc): each block's forward states (world poses,
+// twists, parent motion, joint forces) are computed into a per-thread scratch first (forward_sample of
+// recursion.h), W samples per step (lanes.h), so no per-body state tensor is materialised.
 template <typename T>
 void rnea_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
-                           int64_t ba_stride, T* out, T* wr) {
+                           int64_t ba_stride, T* out, T* wr, lanes::Flag& bad) {
   const int64_t nb = m.nb, nv = m.nv;
   std::vector<int64_t> end, vend;
   der::subtree_ends(m, end, vend);
-  at::parallel_for(0, N, 1, [&](int64_t begin, int64_t stop) {
-    std::vector<T> scratch(72 * nb + 36 * nv + 54 * nb);
-    T *Mg = scratch.data(), *Dg = Mg + 36 * nb, *Row = Dg + 36 * nb, *Sw = Row + 12 * nv, *Col = Sw + 6 * nv;
-    T *R = Col + 18 * nv, *p = R + 9 * nb, *Rr = p + 3 * nb, *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb,
-      *vp = a + 6 * nb, *ap = vp + 6 * nb, *fj = ap + 6 * nb;
-    for (int64_t n = begin; n < stop; ++n) {
-      forward_sample<T>(m, q + nv * n, qd + nv * n, qdd + nv * n, ba + ba_stride * n, R, p, Rr, pr, v, a, vp, ap,
-                        nullptr, fj);
-      dynamics_jacobians_sample(m, vend.data(), R, p, v, vp, ap, fj, qd + nv * n, Mg, Dg, Row, Sw, Col,
-                                out + 3 * nv * nv * n, wr + 18 * nv * n);
-    }
+  lanes::batch_for<T>(N, [&](auto tag, int64_t n0) {
+    using V = typename decltype(tag)::type;
+    const int64_t no = 3 * nv * nv, nw = 18 * nv;
+    V* buf = lanes::scratch<V>(72 * nb + 36 * nv + 54 * nb + 3 * nv + 6 + no + nw);
+    V *Mg = buf, *Dg = Mg + 36 * nb, *Row = Dg + 36 * nb, *Sw = Row + 12 * nv, *Col = Sw + 6 * nv;
+    V *R = Col + 18 * nv, *p = R + 9 * nb, *Rr = p + 3 * nb, *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb,
+      *vp = a + 6 * nb, *ap = vp + 6 * nb, *fj = ap + 6 * nb, *qv = fj + 6 * nb, *qdv = qv + nv, *qddv = qdv + nv,
+      *bav = qddv + nv, *o = bav + 6, *w = o + no;
+    bad |= lanes::load(q, nv, n0, nv, qv) | lanes::load(qd, nv, n0, nv, qdv) | lanes::load(qdd, nv, n0, nv, qddv);
+    if (ba_stride) lanes::load(ba, ba_stride, n0, 6, bav); else sm::copy6(ba, bav);
+    forward_sample(m, qv, qdv, qddv, bav, R, p, Rr, pr, v, a, vp, ap, static_cast<V*>(nullptr), fj);
+    dynamics_jacobians_sample(m, vend.data(), R, p, v, vp, ap, fj, qdv, Mg, Dg, Row, Sw, Col, o, w);
+    lanes::store(o, no, out, no, n0);
+    lanes::store(w, nw, wr, nw, n0);
   });
 }
 
@@ -329,11 +339,13 @@ std::tuple<at::Tensor, at::Tensor> rnea_jacobians(const at::Tensor& ints, const 
   const at::Tensor &q = in.q, &qd = in.qd, &qdd = in.qdd, &ba = in.ba;
   at::Tensor out = at::empty({N, 3, nv, nv}, qd.options());
   at::Tensor wr = at::empty({N, 3, 6, nv}, qd.options());
+  lanes::Flag bad;
   AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_rnea_jacobians", [&] {
     const auto m = view_model<scalar_t>(ints, reals);
     auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
-    rnea_jacobians_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, P(out), P(wr));
+    rnea_jacobians_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, P(out), P(wr), bad);
   });
+  TORCH_CHECK_VALUE(!bad, fn, ": q, qd or qdd contains non-finite values (NaN or inf)");
   return {out, wr};
 }
 

@@ -1,9 +1,14 @@
 // Per-body steps of the CMTM recursions, shared by every algorithm file (forward.cpp, rnea.cpp,
-// link_kinematics.cpp, crba.cpp and the later derivative passes). They mirror
-// torch_cmtm/algorithms/kinematics.py and dynamics.py operation by operation.
+// link_kinematics.cpp, crba.cpp and the derivative passes). They mirror torch_cmtm/algorithms/kinematics.py
+// and dynamics.py operation by operation.
+//
+// Every step is a template on the lane type V (lanes.h): V = T runs one sample (the reference path), V a
+// pack runs W samples at once; the model (FlatModel<S>) stays scalar. Joint-type dispatch lives here, one
+// switch per helper (joint_transform, K_times, KT_times): a new joint type adds one case to each.
 #pragma once
 
 #include "flat_model.h"
+#include "lanes.h"
 #include "small_matrix.h"
 
 #include <cmath>
@@ -11,41 +16,110 @@
 
 namespace tcm {
 
+// Rodrigues coefficients a = sin t / t, b = (1 - cos t) / t^2 of t2 = t^2 (so3._angle_coeffs: Taylor
+// series below small_angle_t2, lane-wise for packs).
+template <typename V>
+inline void rodrigues_ab(V t2, V& a, V& b) {
+  using S = lanes::scalar_t<V>;
+  const S small = sm::small_angle_t2<S>();
+  if constexpr (!lanes::is_pack<V>()) {
+    if (t2 < small) {
+      a = S(1) - t2 / S(6) + t2 * t2 / S(120);
+      b = S(0.5) - t2 / S(24) + t2 * t2 / S(720);
+    } else {
+      const S t = std::sqrt(t2);
+      S s, c;
+      sm::sin_cos(t, &s, &c);
+      a = s / t;
+      b = (S(1) - c) / (t * t);
+    }
+  } else {
+    const auto tiny = t2 < small;
+    const V tt = tiny ? V{} + S(1) : t2;  // keeps the unused branch finite
+    const V t = lanes::vsqrt(tt);
+    V s, c;
+    lanes::sin_cos(t, &s, &c);
+    const V a_big = s / t, b_big = (S(1) - c) / (t * t);
+    const V a_small = S(1) - t2 / S(6) + t2 * t2 / S(120), b_small = S(0.5) - t2 / S(24) + t2 * t2 / S(720);
+    a = tiny ? a_small : a_big;
+    b = tiny ? b_small : b_big;
+  }
+}
+
+// Rodrigues R = E + a [r x] + b [r x]^2 (so3.exp, same branches); [r x]^2 = r r^T - t2 E.
+template <typename V>
+inline void so3_exp(const V* r, V* R) {
+  using S = lanes::scalar_t<V>;
+  const V t2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+  V a, b;
+  rodrigues_ab(t2, a, b);
+  const V x = r[0], y = r[1], z = r[2];
+  R[0] = S(1) + b * (x * x - t2);
+  R[1] = -a * z + b * (x * y);
+  R[2] = a * y + b * (x * z);
+  R[3] = a * z + b * (x * y);
+  R[4] = S(1) + b * (y * y - t2);
+  R[5] = -a * x + b * (y * z);
+  R[6] = -a * y + b * (x * z);
+  R[7] = a * x + b * (y * z);
+  R[8] = S(1) + b * (z * z - t2);
+}
+
+// exp(q [u x]) for a unit axis u: E + sin q [u x] + (1 - cos q) [u x]^2 with [u x]^2 = u u^T - E.
+// Equal to so3_exp(q u) (which it replaces for revolute joints) up to rounding.
+template <typename S, typename V>
+inline void so3_exp_axis(const S* u, V q, V* R) {
+  V s, c;
+  lanes::sin_cos(q, &s, &c);
+  const V b = S(1) - c;
+  const S x = u[0], y = u[1], z = u[2];
+  const V bx = b * x, by = b * y, bz = b * z;
+  R[0] = c + bx * x;
+  R[1] = bx * y - s * z;
+  R[2] = bx * z + s * y;
+  R[3] = bx * y + s * z;
+  R[4] = c + by * y;
+  R[5] = by * z - s * x;
+  R[6] = bx * z - s * y;
+  R[7] = by * z + s * x;
+  R[8] = c + bz * z;
+}
+
 // Relative pose A(p0, R0) exp(K_b q_b) of body b in its parent (kinematics.joint_transform).
-template <typename T>
-inline void joint_transform(const FlatModel<T>& m, int64_t b, const T* qb, T* Rr, T* pr) {
-  const T *R0 = m.R0(b), *p0 = m.p0(b), *ax = m.axis(b);
+template <typename S, typename V>
+inline void joint_transform(const FlatModel<S>& m, int64_t b, const V* qb, V* Rr, V* pr) {
+  const S *R0 = m.R0(b), *p0 = m.p0(b), *ax = m.axis(b);
   switch (m.jtype[b]) {
     case REVOLUTE: {
-      T E[9];
-      const T n2 = sm::dot3(ax, ax);
-      if (std::abs(n2 - T(1)) <= T(8) * std::numeric_limits<T>::epsilon()) {  // unit axis (the builder's)
-        sm::so3_exp_axis(ax, qb[0], E);
+      V E[9];
+      const S n2 = sm::dot3(ax, ax);
+      if (std::abs(n2 - S(1)) <= S(8) * std::numeric_limits<S>::epsilon()) {  // unit axis (the builder's)
+        so3_exp_axis(ax, qb[0], E);
       } else {
-        T r[3] = {qb[0] * ax[0], qb[0] * ax[1], qb[0] * ax[2]};
-        sm::so3_exp(r, E);
+        V r[3] = {qb[0] * ax[0], qb[0] * ax[1], qb[0] * ax[2]};
+        so3_exp(r, E);
       }
       sm::mm3(R0, E, Rr);
       sm::copy3(p0, pr);
       break;
     }
     case SPHERICAL: {
-      T E[9];
-      sm::so3_exp(qb, E);
+      V E[9];
+      so3_exp(qb, E);
       sm::mm3(R0, E, Rr);
       sm::copy3(p0, pr);
       break;
     }
     case PRISMATIC: {
-      T Ra[3];
+      S Ra[3];
       sm::mv3(R0, ax, Ra);
       sm::copy9(R0, Rr);
       for (int i = 0; i < 3; ++i) pr[i] = p0[i] + qb[0] * Ra[i];
       break;
     }
     case FREE: {
-      T E[9], Rp[3];
-      sm::so3_exp(qb + 3, E);
+      V E[9], Rp[3];
+      so3_exp(qb + 3, E);
       sm::mm3(R0, E, Rr);
       sm::mv3(R0, qb, Rp);
       for (int i = 0; i < 3; ++i) pr[i] = p0[i] + Rp[i];
@@ -58,21 +132,21 @@ inline void joint_transform(const FlatModel<T>& m, int64_t b, const T* qb, T* Rr
 }
 
 // o = K_b x for joint-space x (n_b) -> 6 (Eq. 22)
-template <typename T>
-inline void K_times(const FlatModel<T>& m, int64_t b, const T* x, T* o) {
-  const T* ax = m.axis(b);
+template <typename S, typename X, typename O>
+inline void K_times(const FlatModel<S>& m, int64_t b, const X* x, O* o) {
+  const S* ax = m.axis(b);
   switch (m.jtype[b]) {
     case REVOLUTE:
-      o[0] = o[1] = o[2] = T(0);
+      o[0] = o[1] = o[2] = O{};
       o[3] = x[0] * ax[0]; o[4] = x[0] * ax[1]; o[5] = x[0] * ax[2];
       break;
     case PRISMATIC:
       o[0] = x[0] * ax[0]; o[1] = x[0] * ax[1]; o[2] = x[0] * ax[2];
-      o[3] = o[4] = o[5] = T(0);
+      o[3] = o[4] = o[5] = O{};
       break;
     case SPHERICAL:
-      o[0] = o[1] = o[2] = T(0);
-      o[3] = x[0]; o[4] = x[1]; o[5] = x[2];
+      o[0] = o[1] = o[2] = O{};
+      o[3] = sm::lift<O>(x[0]); o[4] = sm::lift<O>(x[1]); o[5] = sm::lift<O>(x[2]);
       break;
     case FREE:
       sm::copy6(x, o);
@@ -83,9 +157,9 @@ inline void K_times(const FlatModel<T>& m, int64_t b, const T* x, T* o) {
 }
 
 // o (n_b) = K_b^T h: the joint torque of Eq. (36)
-template <typename T>
-inline void KT_times(const FlatModel<T>& m, int64_t b, const T* h, T* o) {
-  const T* ax = m.axis(b);
+template <typename S, typename X, typename O>
+inline void KT_times(const FlatModel<S>& m, int64_t b, const X* h, O* o) {
+  const S* ax = m.axis(b);
   switch (m.jtype[b]) {
     case REVOLUTE: o[0] = sm::dot3(h + 3, ax); break;
     case PRISMATIC: o[0] = sm::dot3(h, ax); break;
@@ -99,13 +173,13 @@ inline void KT_times(const FlatModel<T>& m, int64_t b, const T* h, T* o) {
 //   vp = A_rel^-1 v_par, ap = A_rel^-1 a_par (a_par = base_acc and v_par = 0 for a root),
 //   v = vp + K qd,  a = ap + K qdd + [vp .] (K qd).
 // qd / qdd point at the body's slice (unused when nqj = 0).
-template <typename T>
-inline void body_motion(const FlatModel<T>& m, int64_t b, const T* Rr, const T* pr, const T* vpar,
-                        const T* apar, const T* qd, const T* qdd, T* vp, T* ap, T* v, T* a) {
+template <typename S, typename V>
+inline void body_motion(const FlatModel<S>& m, int64_t b, const V* Rr, const V* pr, const V* vpar,
+                        const V* apar, const V* qd, const V* qdd, V* vp, V* ap, V* v, V* a) {
   if (vpar == nullptr) sm::zero6(vp); else sm::inv_transform_motion(Rr, pr, vpar, vp);
   sm::inv_transform_motion(Rr, pr, apar, ap);
   if (m.nqj[b]) {
-    T vj[6], aj[6], c[6];
+    V vj[6], aj[6], c[6];
     K_times(m, b, qd, vj);
     K_times(m, b, qdd, aj);
     sm::cross_motion(vp, vj, c);
@@ -120,41 +194,42 @@ inline void body_motion(const FlatModel<T>& m, int64_t b, const T* Rr, const T* 
 }
 
 // Inertial force f = M dv - [v .]^T M v (Eq. 18)
-template <typename T>
-inline void body_force(const FlatModel<T>& m, int64_t b, const T* v, const T* a, T* f) {
-  T Mv[6], Ma[6], c[6];
-  const T* M = m.M(b);
+template <typename S, typename V>
+inline void body_force(const FlatModel<S>& m, int64_t b, const V* v, const V* a, V* f) {
+  V Mv[6], Ma[6], c[6];
+  const S* M = m.M(b);
   sm::mv_inertia(M, v, Mv);
   sm::mv_inertia(M, a, Ma);
   sm::cross_force_dual(v, Mv, c);
   for (int i = 0; i < 6; ++i) f[i] = Ma[i] - c[i];
 }
 
-// One sample of the forward pass (kinematics.body_states, then dynamics.body_forces when fj is not
-// null): relative poses Rr/pr, twists v, accelerations a, the parent's motion vp/ap seen in each body,
-// world poses when R/p are not null, vp/ap when not null, inertial forces when f is not null (fj needs them: f may be null
-// only if the caller does not want them kept). Arrays are nb x {9, 3, 6} for this sample.
-template <typename T>
-inline void forward_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* qdd, const T* ba, T* R, T* p,
-                           T* Rr, T* pr, T* v, T* a, T* vp, T* ap, T* f, T* fj) {
+// One sample (or one block of lanes) of the forward pass (kinematics.body_states, then
+// dynamics.body_forces when fj is not null): relative poses Rr/pr, twists v, accelerations a, world poses
+// when R/p are not null, the parent's motion seen in each body vp/ap when not null, inertial forces when f
+// is not null (fj needs them: f may be null only if the caller does not want them kept). Arrays are
+// nb x {9, 3, 6}.
+template <typename S, typename V>
+inline void forward_sample(const FlatModel<S>& m, const V* q, const V* qd, const V* qdd, const V* ba, V* R, V* p,
+                           V* Rr, V* pr, V* v, V* a, V* vp, V* ap, V* f, V* fj) {
   const int64_t nb = m.nb;
   for (int64_t b = 0; b < nb; ++b) {
     const int64_t s = m.q_start[b], par = m.parent[b];
-    T *Rrb = Rr + 9 * b, *prb = pr + 3 * b;
+    V *Rrb = Rr + 9 * b, *prb = pr + 3 * b;
     joint_transform(m, b, q + s, Rrb, prb);
     if (R != nullptr) {
       if (par < 0) {
         sm::copy9(Rrb, R + 9 * b);
         sm::copy3(prb, p + 3 * b);
       } else {
-        T t[3];
+        V t[3];
         sm::mm3(R + 9 * par, Rrb, R + 9 * b);
         sm::mv3(R + 9 * par, prb, t);
         for (int i = 0; i < 3; ++i) p[3 * b + i] = p[3 * par + i] + t[i];
       }
     }
-    T vpl[6], apl[6];  // the parent's motion seen in b, kept only when the caller asks (vp, ap not null)
-    body_motion(m, b, Rrb, prb, par < 0 ? static_cast<const T*>(nullptr) : v + 6 * par,
+    V vpl[6], apl[6];  // the parent's motion seen in b, kept only when the caller asks (vp, ap not null)
+    body_motion(m, b, Rrb, prb, par < 0 ? static_cast<const V*>(nullptr) : v + 6 * par,
                 par < 0 ? ba : a + 6 * par, qd + s, qdd + s, vp ? vp + 6 * b : vpl, ap ? ap + 6 * b : apl,
                 v + 6 * b, a + 6 * b);
     if (fj != nullptr) {  // Eq. (18) while the body's motion is in registers

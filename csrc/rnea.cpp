@@ -1,14 +1,14 @@
 // Fused recursive Newton-Euler inverse dynamics (the hot path): the forward CMTM recursion (Eq. 10),
 // inertial forces (Eq. 18), the backward force balance f_b^{p(b)} = f_b + sum_c A_c^{-T} f_c^{b} (Eq. 31)
-// and tau_b = K_b^T f_b^{p(b)} (Eq. 36), or the external wrench F_ex (Eq. 39). Nothing per body is
-// written to memory outside a per-task scratch buffer allocated once per parallel chunk.
+// and tau_b = K_b^T f_b^{p(b)} (Eq. 36), or the external wrench F_ex (Eq. 39). W samples per step
+// (lanes.h); nothing per body is written to memory outside a per-thread scratch buffer.
+//
+// Registered as torch.ops.torch_cmtm.rnea / external_wrench (schemas at the end).
 #include <ATen/Dispatch.h>
-#include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
+#include <torch/library.h>
 
-#include <vector>
-
-#include "ops.h"
+#include "lanes.h"
 #include "recursion.h"
 
 namespace tcm {
@@ -17,20 +17,21 @@ namespace {
 
 constexpr int kScratch = 30;  // per body: Rr 9, pr 3, v 6, a 6, fj 6
 
-// One sample: fills the scratch with Rr, pr, v, a and the joint forces fj of every body. The same
-// recursion as recursion.h's forward_sample, kept in this interleaved one-record-per-body layout for the
-// hot path: measured 2.49 vs 2.90 us/state (Talos, batch 512) against forward_sample's separate arrays.
-template <typename T>
-inline void rnea_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* qdd, const T* ba, T* s) {
+// One sample (or block of lanes): fills the scratch with Rr, pr, v, a and the joint forces fj of every
+// body. The same recursion as recursion.h's forward_sample, kept in this interleaved one-record-per-body
+// layout for the hot path: measured 2.49 vs 2.90 us/state (Talos, batch 512, scalar) against
+// forward_sample's separate arrays (the records of a body and of its parent stay close in cache).
+template <typename S, typename V>
+inline void rnea_sample(const FlatModel<S>& m, const V* q, const V* qd, const V* qdd, const V* ba, V* s) {
   const int64_t nb = m.nb;
   for (int64_t b = 0; b < nb; ++b) {
-    T* sb = s + kScratch * b;
-    T *Rr = sb, *pr = sb + 9, *v = sb + 12, *a = sb + 18, *fj = sb + 24;
+    V* sb = s + kScratch * b;
+    V *Rr = sb, *pr = sb + 9, *v = sb + 12, *a = sb + 18, *fj = sb + 24;
     const int64_t st = m.q_start[b], par = m.parent[b];
-    T vp[6], ap[6];
+    V vp[6], ap[6];
     joint_transform(m, b, q + st, Rr, pr);
     if (par < 0)
-      body_motion(m, b, Rr, pr, static_cast<const T*>(nullptr), ba, qd + st, qdd + st, vp, ap, v, a);
+      body_motion(m, b, Rr, pr, static_cast<const V*>(nullptr), ba, qd + st, qdd + st, vp, ap, v, a);
     else
       body_motion(m, b, Rr, pr, s + kScratch * par + 12, s + kScratch * par + 18, qd + st, qdd + st, vp, ap, v, a);
     body_force(m, b, v, a, fj);
@@ -38,7 +39,7 @@ inline void rnea_sample(const FlatModel<T>& m, const T* q, const T* qd, const T*
   for (int64_t b = nb - 1; b > 0; --b) {
     const int64_t par = m.parent[b];
     if (par >= 0) {
-      const T* sb = s + kScratch * b;
+      const V* sb = s + kScratch * b;
       sm::add_transform_force(sb, sb + 9, sb + 24, s + kScratch * par + 24);
     }
   }
@@ -47,24 +48,24 @@ inline void rnea_sample(const FlatModel<T>& m, const T* q, const T* qd, const T*
 // tau (Eq. 36) or, with kWrench, F_ex (Eq. 39) of every sample; out is (N, nv) or (N, 6).
 template <typename T, bool kWrench>
 void rnea_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
-                 int64_t bas, T* out) {
-  const int64_t nb = m.nb, nv = m.nv;
-  at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
-    std::vector<T> scratch(kScratch * nb);
-    T* s = scratch.data();
-    for (int64_t n = begin; n < end; ++n) {
-      rnea_sample(m, q + n * nv, qd + n * nv, qdd + n * nv, ba + n * bas, s);
-      if (kWrench) {
-        T* o = out + 6 * n;
-        sm::zero6(o);
-        for (int64_t b = 0; b < nb; ++b)  // a root's world pose is its relative pose
-          if (m.parent[b] < 0) sm::add_transform_force(s + kScratch * b, s + kScratch * b + 9, s + kScratch * b + 24, o);
-      } else {
-        T* tn = out + n * nv;
-        for (int64_t b = 0; b < nb; ++b)
-          if (m.nqj[b]) KT_times(m, b, s + kScratch * b + 24, tn + m.q_start[b]);
-      }
+                 int64_t bas, T* out, lanes::Flag& bad) {
+  const int64_t nb = m.nb, nv = m.nv, no = kWrench ? 6 : nv;
+  lanes::batch_for<T>(N, [&](auto tag, int64_t n0) {
+    using V = typename decltype(tag)::type;
+    V* s = lanes::scratch<V>(kScratch * nb + 3 * nv + 6 + no);
+    V *qv = s + kScratch * nb, *qdv = qv + nv, *qddv = qdv + nv, *bav = qddv + nv, *o = bav + 6;
+    bad |= lanes::load(q, nv, n0, nv, qv) | lanes::load(qd, nv, n0, nv, qdv) | lanes::load(qdd, nv, n0, nv, qddv);
+    if (bas) lanes::load(ba, bas, n0, 6, bav); else sm::copy6(ba, bav);
+    rnea_sample(m, qv, qdv, qddv, bav, s);
+    if (kWrench) {
+      sm::zero6(o);
+      for (int64_t b = 0; b < nb; ++b)  // a root's world pose is its relative pose
+        if (m.parent[b] < 0) sm::add_transform_force(s + kScratch * b, s + kScratch * b + 9, s + kScratch * b + 24, o);
+    } else {
+      for (int64_t b = 0; b < nb; ++b)
+        if (m.nqj[b]) KT_times(m, b, s + kScratch * b + 24, o + m.q_start[b]);
     }
+    lanes::store(o, no, out, no, n0);
   });
 }
 
@@ -75,24 +76,35 @@ at::Tensor run(const char* fn, const at::Tensor& ints, const at::Tensor& reals, 
   const int64_t N = in.N, nv = in.nv, bas = in.ba_stride;
   const at::Tensor &q = in.q, &qd = in.qd, &qdd = in.qdd, &ba = in.ba;
   at::Tensor out = at::empty({N, kWrench ? int64_t(6) : nv}, q.options());
+  lanes::Flag bad;
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "torch_cmtm_rnea", [&] {
     const auto m = view_model<scalar_t>(ints, reals);
-    rnea_kernel<scalar_t, kWrench>(m, N, q.data_ptr<scalar_t>(), qd.data_ptr<scalar_t>(), qdd.data_ptr<scalar_t>(), ba.data_ptr<scalar_t>(),
-      bas, out.data_ptr<scalar_t>());
+    rnea_kernel<scalar_t, kWrench>(m, N, q.data_ptr<scalar_t>(), qd.data_ptr<scalar_t>(), qdd.data_ptr<scalar_t>(),
+                                   ba.data_ptr<scalar_t>(), bas, out.data_ptr<scalar_t>(), bad);
   });
+  TORCH_CHECK_VALUE(!bad, fn, ": q, qd or qdd contains non-finite values (NaN or inf)");
   return out;
 }
 
-}  // namespace
-
 at::Tensor rnea(const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q, const at::Tensor& qd,
                 const at::Tensor& qdd, const at::Tensor& base_acc) {
-  return run<false>("torch_cmtm._C.rnea", ints, reals, q, qd, qdd, base_acc);
+  return run<false>("torch_cmtm.rnea", ints, reals, q, qd, qdd, base_acc);
 }
 
 at::Tensor external_wrench(const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q,
                            const at::Tensor& qd, const at::Tensor& qdd, const at::Tensor& base_acc) {
-  return run<true>("torch_cmtm._C.external_wrench", ints, reals, q, qd, qdd, base_acc);
+  return run<true>("torch_cmtm.external_wrench", ints, reals, q, qd, qdd, base_acc);
 }
 
+}  // namespace
 }  // namespace tcm
+
+TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
+  m.def("rnea(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc) -> Tensor");
+  m.def("external_wrench(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc) -> Tensor");
+}
+
+TORCH_LIBRARY_IMPL(torch_cmtm, CPU, m) {
+  m.impl("rnea", &tcm::rnea);
+  m.impl("external_wrench", &tcm::external_wrench);
+}

@@ -1,58 +1,75 @@
 // Fixed-size 3-vector / 3x3 / 6-vector arithmetic on raw arrays (row-major), the structured forms of
 // torch_cmtm/spatial.py. Everything is inline and allocation-free so the per-body recursions stay in
-// registers / on the stack. Spatial vectors are [linear; angular] (DESIGN.md).
+// registers / on the stack. Spatial vectors are [linear; angular] (the conventions page, docs/conventions.md).
+//
+// Every helper is generic in its value types (lanes.h): arguments may be scalars or W-lane packs, mixed
+// (a scalar model constant times a pack of samples); the output's type is the out-pointer's.
 #pragma once
 
 #include <cmath>
+#include <type_traits>
 
 namespace tcm {
 namespace sm {
 
-template <typename T> inline void copy3(const T* a, T* o) { o[0] = a[0]; o[1] = a[1]; o[2] = a[2]; }
-template <typename T> inline void copy6(const T* a, T* o) { for (int i = 0; i < 6; ++i) o[i] = a[i]; }
-template <typename T> inline void copy9(const T* a, T* o) { for (int i = 0; i < 9; ++i) o[i] = a[i]; }
-template <typename T> inline void zero6(T* o) { for (int i = 0; i < 6; ++i) o[i] = T(0); }
+// x as a value of type O (a scalar broadcast to every lane of a pack; x - 0 keeps the sign of zero).
+template <typename O, typename X> inline O lift(X x) {
+  if constexpr (std::is_same<O, X>::value) return x; else return x - O{};
+}
+
+template <typename A, typename O> inline void copy3(const A* a, O* o) {
+  for (int i = 0; i < 3; ++i) o[i] = lift<O>(a[i]);
+}
+template <typename A, typename O> inline void copy6(const A* a, O* o) {
+  for (int i = 0; i < 6; ++i) o[i] = lift<O>(a[i]);
+}
+template <typename A, typename O> inline void copy9(const A* a, O* o) {
+  for (int i = 0; i < 9; ++i) o[i] = lift<O>(a[i]);
+}
+template <typename O> inline void zero6(O* o) { for (int i = 0; i < 6; ++i) o[i] = O{}; }
 
 // o = a x b (o may not alias a or b)
-template <typename T> inline void cross(const T* a, const T* b, T* o) {
+template <typename A, typename B, typename O> inline void cross(const A* a, const B* b, O* o) {
   o[0] = a[1] * b[2] - a[2] * b[1];
   o[1] = a[2] * b[0] - a[0] * b[2];
   o[2] = a[0] * b[1] - a[1] * b[0];
 }
-template <typename T> inline T dot3(const T* a, const T* b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+template <typename A, typename B> inline auto dot3(const A* a, const B* b) {
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
 
 // o = A x
-template <typename T> inline void mv3(const T* A, const T* x, T* o) {
+template <typename M, typename X, typename O> inline void mv3(const M* A, const X* x, O* o) {
   o[0] = A[0] * x[0] + A[1] * x[1] + A[2] * x[2];
   o[1] = A[3] * x[0] + A[4] * x[1] + A[5] * x[2];
   o[2] = A[6] * x[0] + A[7] * x[1] + A[8] * x[2];
 }
 // o = A^T x
-template <typename T> inline void mtv3(const T* A, const T* x, T* o) {
+template <typename M, typename X, typename O> inline void mtv3(const M* A, const X* x, O* o) {
   o[0] = A[0] * x[0] + A[3] * x[1] + A[6] * x[2];
   o[1] = A[1] * x[0] + A[4] * x[1] + A[7] * x[2];
   o[2] = A[2] * x[0] + A[5] * x[1] + A[8] * x[2];
 }
 // O = A B
-template <typename T> inline void mm3(const T* A, const T* B, T* O) {
+template <typename MA, typename MB, typename O> inline void mm3(const MA* A, const MB* B, O* C) {
   for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) O[3 * i + j] = A[3 * i] * B[j] + A[3 * i + 1] * B[3 + j] + A[3 * i + 2] * B[6 + j];
+    for (int j = 0; j < 3; ++j) C[3 * i + j] = A[3 * i] * B[j] + A[3 * i + 1] * B[3 + j] + A[3 * i + 2] * B[6 + j];
 }
 // o = M x for a 6x6 row-major M
-template <typename T> inline void mv6(const T* M, const T* x, T* o) {
+template <typename M, typename X, typename O> inline void mv6(const M* A, const X* x, O* o) {
   for (int i = 0; i < 6; ++i) {
-    const T* r = M + 6 * i;
+    const M* r = A + 6 * i;
     o[i] = r[0] * x[0] + r[1] * x[1] + r[2] * x[2] + r[3] * x[3] + r[4] * x[4] + r[5] * x[5];
   }
 }
 
 // o = M x for a rigid-body inertia of Eq. (16), M = [[m E, -[h x]], [[h x], I]] (h = m c, I about the
 // frame origin), read from its row-major 6x6 storage: [m x_l - h x x_a; h x x_l + I x_a]. 42 flops instead
-// of the 66 of mv6; torch_cmtm/_cpp.py::flat_model checks that every M has this structure.
-template <typename T> inline void mv_inertia(const T* M, const T* x, T* o) {
-  const T mass = M[0];
-  const T h[3] = {M[31], M[20], M[24]};  // [h x] at rows 3..5, cols 0..2: h1 = M(5,1), h2 = M(3,2), h3 = M(4,0)
-  T c1[3], c2[3];
+// of the 66 of mv6; torch_cmtm/_cpp.py checks that every M has this structure.
+template <typename S, typename X, typename O> inline void mv_inertia(const S* M, const X* x, O* o) {
+  const S mass = M[0];
+  const S h[3] = {M[31], M[20], M[24]};  // [h x] at rows 3..5, cols 0..2: h1 = M(5,1), h2 = M(3,2), h3 = M(4,0)
+  O c1[3], c2[3];
   cross(h, x + 3, c1);
   cross(h, x, c2);
   o[0] = mass * x[0] - c1[0]; o[1] = mass * x[1] - c1[1]; o[2] = mass * x[2] - c1[2];
@@ -65,31 +82,6 @@ template <typename T> inline void mv_inertia(const T* M, const T* x, T* o) {
 template <typename T> inline T small_angle_t2();
 template <> inline double small_angle_t2<double>() { return 1e-8; }
 template <> inline float small_angle_t2<float>() { return 1e-4f; }
-
-// Rodrigues R = E + a [r x] + b [r x]^2, a = sin t / t, b = (1 - cos t) / t^2 (so3.exp, same branches).
-template <typename T> inline void so3_exp(const T* r, T* R) {
-  const T t2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
-  T a, b;
-  if (t2 < small_angle_t2<T>()) {
-    a = T(1) - t2 / T(6) + t2 * t2 / T(120);
-    b = T(0.5) - t2 / T(24) + t2 * t2 / T(720);
-  } else {
-    const T t = std::sqrt(t2);
-    a = std::sin(t) / t;
-    b = (T(1) - std::cos(t)) / (t * t);
-  }
-  // [r x]^2 = r r^T - t2 E
-  const T x = r[0], y = r[1], z = r[2];
-  R[0] = T(1) + b * (x * x - t2);
-  R[1] = -a * z + b * (x * y);
-  R[2] = a * y + b * (x * z);
-  R[3] = a * z + b * (x * y);
-  R[4] = T(1) + b * (y * y - t2);
-  R[5] = -a * x + b * (y * z);
-  R[6] = -a * y + b * (x * z);
-  R[7] = a * x + b * (y * z);
-  R[8] = T(1) + b * (z * z - t2);
-}
 
 // sin and cos of one angle in one libm call where glibc has it.
 inline void sin_cos(double x, double* s, double* c) {
@@ -107,35 +99,19 @@ inline void sin_cos(float x, float* s, float* c) {
 #endif
 }
 
-// exp(q [u x]) for a unit axis u: E + sin q [u x] + (1 - cos q) [u x]^2 with [u x]^2 = u u^T - E.
-// Equal to so3_exp(q u) (which it replaces for revolute joints) up to rounding.
-template <typename T> inline void so3_exp_axis(const T* u, T q, T* R) {
-  T s, c;
-  sin_cos(q, &s, &c);
-  const T b = T(1) - c, x = u[0], y = u[1], z = u[2];
-  const T bx = b * x, by = b * y, bz = b * z;
-  R[0] = c + bx * x;
-  R[1] = bx * y - s * z;
-  R[2] = bx * z + s * y;
-  R[3] = bx * y + s * z;
-  R[4] = c + by * y;
-  R[5] = by * z - s * x;
-  R[6] = bx * z - s * y;
-  R[7] = by * z + s * x;
-  R[8] = c + bz * z;
-}
-
 // A(p, R)^-1 v: parent-frame twist to child frame  [R^T (v - p x w); R^T w]
-template <typename T> inline void inv_transform_motion(const T* R, const T* p, const T* v, T* o) {
-  T c[3], d[3];
+template <typename M, typename P, typename X, typename O>
+inline void inv_transform_motion(const M* R, const P* p, const X* v, O* o) {
+  O c[3], d[3];
   cross(p, v + 3, c);
   d[0] = v[0] - c[0]; d[1] = v[1] - c[1]; d[2] = v[2] - c[2];
   mtv3(R, d, o);
   mtv3(R, v + 3, o + 3);
 }
 // A(p, R) v: child-frame twist to parent frame  [R v + p x R w; R w]
-template <typename T> inline void transform_motion(const T* R, const T* p, const T* v, T* o) {
-  T w[3], c[3];
+template <typename M, typename P, typename X, typename O>
+inline void transform_motion(const M* R, const P* p, const X* v, O* o) {
+  O w[3], c[3];
   mv3(R, v + 3, w);
   mv3(R, v, o);
   cross(p, w, c);
@@ -143,8 +119,9 @@ template <typename T> inline void transform_motion(const T* R, const T* p, const
   copy3(w, o + 3);
 }
 // A(p, R)^-T h: child-frame wrench to parent frame  [R f; p x R f + R n]
-template <typename T> inline void transform_force(const T* R, const T* p, const T* h, T* o) {
-  T f[3], c[3], n[3];
+template <typename M, typename P, typename X, typename O>
+inline void transform_force(const M* R, const P* p, const X* h, O* o) {
+  O f[3], c[3], n[3];
   mv3(R, h, f);
   cross(p, f, c);
   mv3(R, h + 3, n);
@@ -152,22 +129,23 @@ template <typename T> inline void transform_force(const T* R, const T* p, const 
   o[3] = c[0] + n[0]; o[4] = c[1] + n[1]; o[5] = c[2] + n[2];
 }
 // o += A(p, R)^-T h
-template <typename T> inline void add_transform_force(const T* R, const T* p, const T* h, T* o) {
-  T t[6];
+template <typename M, typename P, typename X, typename O>
+inline void add_transform_force(const M* R, const P* p, const X* h, O* o) {
+  O t[6];
   transform_force(R, p, h, t);
   for (int i = 0; i < 6; ++i) o[i] += t[i];
 }
 // [v .] u = [w x u_l + v x u_a; w x u_a]  (Eq. 8)
-template <typename T> inline void cross_motion(const T* v, const T* u, T* o) {
-  T c1[3], c2[3];
+template <typename A, typename B, typename O> inline void cross_motion(const A* v, const B* u, O* o) {
+  O c1[3], c2[3];
   cross(v + 3, u, c1);
   cross(v, u + 3, c2);
   o[0] = c1[0] + c2[0]; o[1] = c1[1] + c2[1]; o[2] = c1[2] + c2[2];
   cross(v + 3, u + 3, o + 3);
 }
 // [v .]^T h = [f x w; f x v + n x w]  (Eq. 35)
-template <typename T> inline void cross_force_dual(const T* v, const T* h, T* o) {
-  T c1[3], c2[3];
+template <typename A, typename B, typename O> inline void cross_force_dual(const A* v, const B* h, O* o) {
+  O c1[3], c2[3];
   cross(h, v + 3, o);
   cross(h, v, c1);
   cross(h + 3, v + 3, c2);

@@ -1,17 +1,22 @@
-"""Loader of the C++ extension ``torch_cmtm._C`` (built by setup.py from csrc/) and its Python wrappers.
+"""Loader of the C++ extension (built by setup.py from csrc/), the one model packing, and the Python
+wrappers of the forward kernels.
 
 ``available()`` says whether it loaded; ``TORCH_CMTM_FORCE_TORCH=1`` (or
 :func:`torch_cmtm.set_backend("torch")`) forces the pure-torch path.
 
-The wrappers have the signatures of :mod:`torch_cmtm.backend` and return the same tensors as the
-pure-torch reference (:mod:`torch_cmtm.algorithms`): any leading batch dims are flattened to ``N``
-for the kernels and restored afterwards; inputs are made contiguous. The kernels are CPU-only,
-float32/float64, and not differentiable: calling them with tensors that require grad while grad mode
-is on raises (call them inside a ``torch.autograd.Function`` or under ``torch.no_grad()``).
+Every kernel is a torch custom operator, ``torch.ops.torch_cmtm.*`` (schemas in csrc/*.cpp; importing
+the extension registers them), with a fake (meta) implementation registered in
+:mod:`torch_cmtm._cpp_fake` so that ``torch.compile`` can trace calls to them. The wrappers here have the
+signatures of :mod:`torch_cmtm.backend` and return the same tensors as the pure-torch reference
+(:mod:`torch_cmtm.algorithms`): any leading batch dims are flattened to ``N`` for the kernels and restored
+afterwards. The kernels are CPU-only, float32/float64, and not differentiable: calling them with tensors
+that require grad while grad mode is on raises (the autograd Functions of :mod:`torch_cmtm.autograd` call
+them inside their forward and backward).
 
 The model is packed once into two flat tensors, cached as ``model._cpp`` (layout in csrc/flat_model.h):
 ``ints = [nb, nv, nl, parent, jtype, q_start, nqj, link_body]`` (int64) and
-``reals = [R0 | p0 | axis | M per body, link_R | link_p per link]`` (the model's dtype).
+``reals = [R0 | p0 | axis | M per body, link_R | link_p per link]`` (the model's dtype). :func:`packed`
+is the only place that builds it; every kernel (forward passes and derivatives) takes it.
 """
 from __future__ import annotations
 
@@ -20,44 +25,56 @@ from typing import Tuple
 
 import torch
 
+__all__ = ["available", "variant", "load_error", "supports", "packed", "flat_model", "forward",
+           "link_kinematics", "rnea", "external_wrench", "mass_matrix", "rnea_fast"]
+
+# widest first: the build torch_cmtm loads where torch reports the CPU capable of it
+_VARIANTS = (("avx512", "torch_cmtm._C_avx512", ("AVX512",)), ("avx2", "torch_cmtm._C_avx2", ("AVX2", "AVX512")),
+             ("portable", "torch_cmtm._C", None))
 
 
 def _load():
-    """The AVX2 + FMA build when torch reports the CPU capable of it, else the portable one."""
+    """The widest build the CPU supports (torch's reported capability), else the portable one."""
     import importlib
 
-    names = ["torch_cmtm._C"]
-    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
-        names.insert(0, "torch_cmtm._C_avx2")
+    cap = torch.backends.cpu.get_cpu_capability()
     err = None
-    for name in names:
+    for key, name, caps in _VARIANTS:
+        if caps is not None and cap not in caps:
+            continue
         try:
-            return importlib.import_module(name), None
+            return importlib.import_module(name), key, None
         except Exception as e:  # noqa: BLE001 - depends on the build
             err = err or e
-    return None, err
+    return None, "none", err
 
 
-_C, _LOAD_ERROR = _load()
+_C, _VARIANT, _LOAD_ERROR = _load()
 
 _forced_torch = os.environ.get("TORCH_CMTM_FORCE_TORCH", "0") not in ("", "0")
 
-__all__ = ["available", "load_error", "supports", "flat_model", "forward", "link_kinematics", "rnea",
-           "external_wrench", "mass_matrix"]
+if _C is not None:
+    from . import _cpp_fake
+
+    _cpp_fake.register()
+    _OPS = torch.ops.torch_cmtm
+    # OpOverloads: about half the Python cost per call of the overload packets
+    _rnea_op, _wrench_op = _OPS.rnea.default, _OPS.external_wrench.default
+    _forward_op, _links_op, _mass_op = _OPS.forward.default, _OPS.link_kinematics.default, _OPS.mass_matrix.default
 
 
 def available() -> bool:
+    """Whether the C++ kernels are loaded and not disabled by ``TORCH_CMTM_FORCE_TORCH``."""
     return _C is not None and not _forced_torch
 
 
 def variant() -> str:
-    """Which build is loaded: ``"avx2"``, ``"portable"`` or ``"none"``."""
-    if _C is None:
-        return "none"
-    return "avx2" if _C.__name__.endswith("_avx2") else "portable"
+    """Which build is loaded: ``"avx512"``, ``"avx2"``, ``"portable"`` or ``"none"``."""
+    return _VARIANT
 
 
 def load_error():
+    """The exception that stopped the extension from loading, or None."""
     return _LOAD_ERROR
 
 
@@ -81,11 +98,15 @@ def supports(m, *tensors) -> bool:
     return True
 
 
-def flat_model(m) -> Tuple[torch.Tensor, torch.Tensor]:
-    """The packed (ints, reals) of ``m``, built once and cached on ``m._cpp``."""
-    cached = getattr(m, "_cpp", None)
+def packed(m) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The packed ``(ints, reals)`` of ``m`` (csrc/flat_model.h), built once and cached on ``m._cpp``.
+
+    For a model in another dtype than the one needed, pack ``validation.model_for(m, dtype, "cpu")``
+    (the cast model is cached on ``m`` and carries its own packing)."""
+    cached = m.__dict__.get("_cpp")
     if cached is not None:
         return cached
+    _require()
     if m.M.device.type != "cpu":
         raise ValueError(f"torch_cmtm C++ kernels run on the CPU; model {m.name!r} is on {m.M.device}")
     if m.M.dtype not in (torch.float32, torch.float64):
@@ -94,13 +115,17 @@ def flat_model(m) -> Tuple[torch.Tensor, torch.Tensor]:
     _check_inertia_structure(m)
     ints = torch.tensor([nb, m.nv, nl] + list(m.parent) + list(m.jtype) + [int(s) for s in m.q_start]
                         + list(m.nqj) + list(m.link_body), dtype=torch.int64)
-    body = torch.cat((m.R0.reshape(nb, 9), m.p0.reshape(nb, 3), m.axis.reshape(nb, 3), m.M.reshape(nb, 36)), 1)
-    link = torch.cat((m.link_R.reshape(nl, 9), m.link_p.reshape(nl, 3)), 1)
+    d = lambda t: t.detach()
+    body = torch.cat((d(m.R0).reshape(nb, 9), d(m.p0).reshape(nb, 3), d(m.axis).reshape(nb, 3),
+                      d(m.M).reshape(nb, 36)), 1)
+    link = torch.cat((d(m.link_R).reshape(nl, 9), d(m.link_p).reshape(nl, 3)), 1)
     reals = torch.cat((body.reshape(-1), link.reshape(-1))).contiguous()
-    if _C is not None:
-        _C.check_model(ints, reals)
+    _OPS.check_model(ints, reals)
     m._cpp = (ints, reals)
     return m._cpp
+
+
+flat_model = packed  # the name the tests and benchmarks of earlier versions use
 
 
 def _check_inertia_structure(m) -> None:
@@ -121,8 +146,8 @@ def _check_inertia_structure(m) -> None:
                          "of the rigid-body form [[m E, -[h x]], [[h x], I]] of Eq. (16); use the torch backend")
 
 
-def _prep(fn: str, m, q: torch.Tensor, *xs, sizes=None):
-    """Validate against the model and flatten batch dims: returns (batch, q2, xs2...)."""
+def _prep(fn: str, m, q: torch.Tensor, *xs):
+    """Validate against the model and flatten batch dims: returns (batch, [q2, xs2...])."""
     _require()
     if not isinstance(q, torch.Tensor):
         raise TypeError(f"{fn}: q must be a tensor, got {type(q).__name__}")
@@ -169,12 +194,13 @@ def forward(m, q, qd, qdd, base_acc, with_forces: bool = False):
     from .algorithms.kinematics import BodyStates
 
     batch, (q2, qd2, qdd2) = _prep("forward", m, q, qd, qdd)
-    ints, reals = flat_model(m)
+    ints, reals = packed(m)
     ba = _base_acc("forward", base_acc, batch, q2.shape[0])
-    out = _C.forward(ints, reals, q2, qd2, qdd2, ba, bool(with_forces))
+    out = _forward_op(ints, reals, q2, qd2, qdd2, ba, bool(with_forces), m.nb)
     nb = m.nb
     shapes = [(nb, 3, 3), (nb, 3), (nb, 3, 3), (nb, 3)] + [(nb, 6)] * 6
-    out = [t.reshape(batch + s) for t, s in zip(out, shapes)]
+    n = 10 if with_forces else 8
+    out = [t.reshape(batch + s) for t, s in zip(out[:n], shapes)]
     bs = BodyStates(*out[:8])
     return bs, (Forces(*out[8:]) if with_forces else None)
 
@@ -182,9 +208,9 @@ def forward(m, q, qd, qdd, base_acc, with_forces: bool = False):
 def link_kinematics(m, q, qd, qdd):
     """``(R (..., L, 3, 3), p (..., L, 3), v (..., L, 6), a (..., L, 6))`` as ``backend.link_kinematics``."""
     batch, (q2, qd2, qdd2) = _prep("link_kinematics", m, q, qd, qdd)
-    ints, reals = flat_model(m)
-    R, p, v, a = _C.link_kinematics(ints, reals, q2, qd2, qdd2)
+    ints, reals = packed(m)
     L = len(m.link_names)
+    R, p, v, a = _links_op(ints, reals, q2, qd2, qdd2, L)
     return (R.reshape(batch + (L, 3, 3)), p.reshape(batch + (L, 3)), v.reshape(batch + (L, 6)),
             a.reshape(batch + (L, 6)))
 
@@ -192,21 +218,64 @@ def link_kinematics(m, q, qd, qdd):
 def rnea(m, q, qd, qdd, base_acc):
     """Joint torques ``tau`` (..., nv) (Eq. 36) by the fused C++ recursion."""
     batch, (q2, qd2, qdd2) = _prep("rnea", m, q, qd, qdd)
-    ints, reals = flat_model(m)
+    ints, reals = packed(m)
     ba = _base_acc("rnea", base_acc, batch, q2.shape[0])
-    return _C.rnea(ints, reals, q2, qd2, qdd2, ba).reshape(batch + (m.nv,))
+    return _rnea_op(ints, reals, q2, qd2, qdd2, ba).reshape(batch + (m.nv,))
 
 
 def external_wrench(m, q, qd, qdd, base_acc):
     """``F_ex`` (..., 6) of Eq. (39), world frame about the origin."""
     batch, (q2, qd2, qdd2) = _prep("external_wrench", m, q, qd, qdd)
-    ints, reals = flat_model(m)
+    ints, reals = packed(m)
     ba = _base_acc("external_wrench", base_acc, batch, q2.shape[0])
-    return _C.external_wrench(ints, reals, q2, qd2, qdd2, ba).reshape(batch + (6,))
+    return _wrench_op(ints, reals, q2, qd2, qdd2, ba).reshape(batch + (6,))
 
 
 def mass_matrix(m, q):
     """Joint-space inertia matrix (..., nv, nv) by the composite rigid body algorithm."""
     batch, (q2,) = _prep("mass_matrix", m, q)
-    ints, reals = flat_model(m)
-    return _C.mass_matrix(ints, reals, q2).reshape(batch + (m.nv, m.nv))
+    ints, reals = packed(m)
+    return _mass_op(ints, reals, q2).reshape(batch + (m.nv, m.nv))
+
+
+_FLOATS = (torch.float32, torch.float64)
+
+
+def rnea_fast(model, q, qd, qdd):
+    """``inverse_dynamics`` with the model's gravity when nothing but the kernel is needed, else None.
+
+    The common call (CPU tensors of one float dtype and the same shape, nothing to differentiate, no
+    torch.func transform, the C++ backend on) skips the general validation: the shape and dtype tests
+    here are the same, and the kernel itself rejects non-finite values (a ValueError, on which this returns
+    None so that the full path names the offending input). Any other call returns None.
+    """
+    from . import backend
+    from .model import Model
+    from .validation import base_acc_row
+
+    if backend._BACKEND == "torch" or not available() or type(model) is not Model:
+        return None
+    T = torch.Tensor
+    if not (isinstance(q, T) and isinstance(qd, T) and isinstance(qdd, T)):
+        return None
+    shape, dt = q.shape, q.dtype
+    nv = model.nv
+    if (not shape or shape[-1] != nv or nv != model.nq or nv == 0 or qd.shape != shape or qdd.shape != shape
+            or qd.dtype is not dt or qdd.dtype is not dt or not (q.is_cpu and qd.is_cpu and qdd.is_cpu)):
+        return None
+    if (q.requires_grad or qd.requires_grad or qdd.requires_grad) and torch.is_grad_enabled():
+        return None
+    if torch._C._functorch.peek_interpreter_stack() is not None:
+        return None
+    m = model
+    if model.M.dtype is not dt:
+        if dt not in _FLOATS or model.M.device.type != "cpu":
+            return None
+        from .validation import model_for
+        m = model_for(model, dt, model.M.device)
+    ints, reals = m.__dict__.get("_cpp") or packed(m)
+    try:
+        tau = _rnea_op(ints, reals, q.reshape(-1, nv), qd.reshape(-1, nv), qdd.reshape(-1, nv), base_acc_row(m))
+    except ValueError:
+        return None
+    return tau if len(shape) == 2 else tau.reshape(shape)

@@ -10,8 +10,8 @@ Same signatures and return values as the pure-torch reference in
 
 The kernels are registered as ``torch.ops.torch_cmtm.{fk_vjp, dynamics_vjp, dynamics_jacobians,
 state_jacobians}`` when ``torch_cmtm._C`` loads. Batch dimensions are flattened here, inputs made
-contiguous, and the model is packed once per dtype (the layout of csrc/flat_model.h). CPU tensors only;
-no autograd through these (they *are* the backward passes).
+contiguous; the model is the one packing of :func:`torch_cmtm._cpp.packed` (csrc/flat_model.h). CPU
+tensors only; no autograd through these (they *are* the backward passes).
 """
 from __future__ import annotations
 
@@ -23,9 +23,11 @@ import torch
 from . import _cpp
 from .model import Model
 
-__all__ = ["available", "fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians", "flat_model"]
+__all__ = ["available", "fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians", "flat_model",
+           "rnea_vjp", "link_vjp", "rnea_jacobians", "coordinate_grad"]
 
-_OPS = ("fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians")
+_OPS = ("fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians", "rnea_vjp", "link_vjp",
+        "rnea_jacobians", "coordinate_grad")
 
 
 def available() -> bool:
@@ -37,31 +39,13 @@ def available() -> bool:
     return all(hasattr(ns, name) for name in _OPS)
 
 
-def _pack(model: Model, dtype: torch.dtype):
-    ints = [model.nb, model.nv, len(model.link_body)]
-    ints += [int(x) for x in model.parent] + [int(x) for x in model.jtype]
-    ints += [int(x) for x in model.q_start] + [int(x) for x in model.nqj] + [int(x) for x in model.link_body]
-    nb, nl = model.nb, len(model.link_body)
-    c = lambda t: t.detach().to("cpu", torch.float64)
-    body = torch.cat((c(model.R0).reshape(nb, 9), c(model.p0).reshape(nb, 3), c(model.axis).reshape(nb, 3),
-                      c(model.M).reshape(nb, 36)), 1)
-    link = torch.cat((c(model.link_R).reshape(nl, 9), c(model.link_p).reshape(nl, 3)), 1)
-    reals = torch.cat((body.reshape(-1), link.reshape(-1))).to(dtype).contiguous()
-    return torch.tensor(ints, dtype=torch.int64), reals
-
-
 def flat_model(model: Model, dtype: torch.dtype):
-    """(ints, reals) of csrc/flat_model.h for ``model`` in ``dtype``: ``torch_cmtm._cpp.flat_model`` when the
-    loader provides one, else packed here and cached on the model per dtype."""
-    if hasattr(_cpp, "flat_model") and model.M.dtype == dtype and model.M.device.type == "cpu":
-        return _cpp.flat_model(model)
-    cache = model.__dict__.get("_cpp_deriv_flat")
-    if cache is None or cache[0] is not model.M:  # Model.to() copies __dict__: rebuild for a new M
-        cache = (model.M, {})
-        model._cpp_deriv_flat = cache
-    if dtype not in cache[1]:
-        cache[1][dtype] = _pack(model, dtype)
-    return cache[1][dtype]
+    """(ints, reals) of csrc/flat_model.h for ``model`` in ``dtype``: the one packing of
+    :func:`torch_cmtm._cpp.packed`, of the model itself or of its cached CPU cast to ``dtype``."""
+    if model.M.dtype != dtype or model.M.device.type != "cpu":
+        from .validation import model_for
+        model = model_for(model, dtype, torch.device("cpu"))
+    return _cpp.packed(model)
 
 
 def _need():
@@ -148,6 +132,22 @@ def rnea_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor,
     gt = None if g_tau is None else F("g_tau", g_tau, (model.nv,))
     gF = None if g_F is None else F("g_F", g_F, (6,))
     out = torch.ops.torch_cmtm.rnea_vjp(*args, gt, gF)
+    return tuple(o.reshape(batch + (model.nv,)) for o in out)
+
+
+def link_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, gR: torch.Tensor,
+             gp: torch.Tensor, gv: torch.Tensor, ga: torch.Tensor):
+    """VJP of :func:`torch_cmtm._cpp.link_kinematics` (link R, p world; v, dv link frame; no gravity) w.r.t.
+    (dq tangent, qd, qdd), the forward pass recomputed per sample in C++. Each result is (..., nv)."""
+    fn = "torch_cmtm link_vjp"
+    _need()
+    batch, dt = tuple(q.shape[:-1]), q.dtype
+    F = lambda name, x, inner: _flat(fn, name, x, batch, inner, dt)
+    ints, reals = flat_model(model, dt)
+    L = len(model.link_names)
+    out = torch.ops.torch_cmtm.link_vjp.default(
+        ints, reals, F("q", q, (model.nq,)), F("qd", qd, (model.nv,)), F("qdd", qdd, (model.nv,)),
+        F("gR", gR, (L, 3, 3)), F("gp", gp, (L, 3)), F("gv", gv, (L, 6)), F("ga", ga, (L, 6)))
     return tuple(o.reshape(batch + (model.nv,)) for o in out)
 
 

@@ -10,7 +10,7 @@ from typing import Optional
 
 import torch
 
-from . import backend
+from . import _cpp, backend
 from .algorithms import dynamics as dyn
 from .algorithms.kinematics import body_states, link_states
 from .model import Model
@@ -56,6 +56,10 @@ def forward_kinematics(model: Model, q, qd=None, qdd=None) -> FKResult:
 
 def inverse_dynamics(model: Model, q, qd, qdd, gravity=None) -> torch.Tensor:
     """Joint torques ``tau`` (..., nv) (Eq. 36); a floating base's first 6 are its wrench in the base frame."""
+    if gravity is None and not torch.compiler.is_compiling():
+        tau = _cpp.rnea_fast(model, q, qd, qdd)  # the common call, validated in one pass (None otherwise)
+        if tau is not None:
+            return tau
     m, q, qd, qdd = check_state(model, "inverse_dynamics", q, qd, qdd, need=("q", "qd", "qdd"))
     return backend.rnea(m, q, qd, qdd, gravity_acc(m, gravity, q))
 

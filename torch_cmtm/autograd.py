@@ -3,7 +3,12 @@
 Two Functions cover every public quantity:
   - :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
     anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
+    :class:`LinkKinematicsFn` is its fused form for link frames on the C++ path (forward kinematics);
   - :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
+
+These Functions are the one autograd path of the library: eager autograd, ``torch.func`` and
+``torch.compile`` (which traces them, and the C++ custom operators inside through their fake
+implementations) all go through them.
 Backward passes are the O(n) VJPs of :mod:`torch_cmtm.algorithms.derivatives`, in the tangent coordinates
 of DESIGN.md, then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
 Both support ``torch.func`` (``setup_context`` + ``generate_vmap_rule``) so ``jacrev``/``vmap`` work.
@@ -19,7 +24,7 @@ from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
 from .model import FREE, SPHERICAL, Model
 
-__all__ = ["KinematicsFn", "DynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
+__all__ = ["KinematicsFn", "LinkKinematicsFn", "DynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
 
 
 def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -68,7 +73,8 @@ def _forward_impl():
 def _check_no_double_backward(*grads):
     """``create_graph=True`` runs backward with grad mode on: the result would miss the dependence of the
     saved forward states on the inputs, so refuse (torch.func transforms pass wrapped grads and are fine)."""
-    if not torch.is_grad_enabled() or torch._C._functorch.peek_interpreter_stack() is not None:
+    if torch.compiler.is_compiling() or not torch.is_grad_enabled() \
+            or torch._C._functorch.peek_interpreter_stack() is not None:
         return
     if any(t is not None and torch._C._functorch.is_functorch_wrapped_tensor(t) for t in grads):
         return
@@ -104,6 +110,37 @@ class KinematicsFn(torch.autograd.Function):
         z = lambda g, like: torch.zeros_like(like) if g is None else g
         gq, gqd, gqdd = _forward_impl().fk_vjp(m, bs, qd, z(gR, bs.R), z(gp, bs.p), z(gv, bs.v), z(ga, bs.a))
         return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None
+
+
+class LinkKinematicsFn(torch.autograd.Function):
+    """(q, qd, qdd) -> link (R, p, v, a) with zero base acceleration, by the C++ kernels only: the forward is
+    the fused link kernel, the backward the link VJP kernel recomputing the forward pass per sample
+    (nothing but the inputs is saved). ``backend.link_kinematics`` takes it where the C++ path applies."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, qd, qdd, model):
+        return _forward_impl()._cpp.link_kinematics(model, q, qd, qdd)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        q, qd, qdd, model = inputs
+        ctx.model = model
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(q, qd, qdd)
+
+    @staticmethod
+    def backward(ctx, gR, gp, gv, ga):
+        _check_no_double_backward(gR, gp, gv, ga)
+        q, qd, qdd = ctx.saved_tensors
+        m = ctx.model
+        L = len(m.link_names)
+        batch = q.shape[:-1]
+        z = lambda g, *inner: q.new_zeros(batch + inner) if g is None else g
+        gq, gqd, gqdd = _forward_impl()._cppd.link_vjp(m, q, qd, qdd, z(gR, L, 3, 3), z(gp, L, 3), z(gv, L, 6),
+                                                       z(ga, L, 6))
+        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None
 
 
 class DynamicsFn(torch.autograd.Function):

@@ -65,7 +65,9 @@ def get_backend() -> str:
 
 
 def _wrapped(t: torch.Tensor) -> bool:
-    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+    """Whether ``t`` is a torch.func wrapper (never while torch.compile traces: the check is not traceable,
+    and compiled graphs see plain tensors)."""
+    return not torch.compiler.is_compiling() and torch._C._functorch.is_functorch_wrapped_tensor(t)
 
 
 def uses_cpp(q: torch.Tensor) -> bool:
@@ -148,8 +150,15 @@ def body_kinematics(m, q, qd, qdd) -> BodyStates:
 
 
 def link_kinematics(m, q, qd, qdd):
-    if not _needs_grad(q, qd, qdd) and uses_cpp(q) and hasattr(_cpp, "link_kinematics"):
-        return _cpp.link_kinematics(m, q, qd, qdd)
+    """Link (R, p, v, a) with zero base acceleration, differentiable in the active gradient mode: on the C++
+    path one Function whose backward is the recomputing link VJP kernel; otherwise the body states'
+    Function composed with the closed-form link frames."""
+    if not _needs_grad(q, qd, qdd):
+        if uses_cpp(q):
+            return _cpp.link_kinematics(m, q, qd, qdd)
+    elif not _twin(q, qd, qdd) and fused_dynamics_ok(q, qd, qdd):
+        from .autograd import LinkKinematicsFn
+        return LinkKinematicsFn.apply(q, qd, qdd, m)
     return link_states(m, body_kinematics(m, q, qd, qdd))
 
 

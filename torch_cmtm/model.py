@@ -317,7 +317,7 @@ class Model:
                                               dtype=torch.bool).reshape(len(self.dof_body), len(self.dof_body))
         self.link_index = {n: i for i, n in enumerate(self.link_names)}
         self.K = self._joint_axes()
-        self._cpp = None  # flattened arrays for the C++ extension, built lazily
+        self._cpp = None  # the packed model of the C++ kernels (torch_cmtm._cpp.packed), built lazily
 
     def _joint_axes(self) -> List[torch.Tensor]:
         """``K_b`` of Eq. (22)/(23): the 6 x n_b selection of joint axes in the body frame."""
@@ -380,8 +380,8 @@ class Model:
             setattr(new, k, getattr(self, k).to(dtype=dtype, device=device))
         new.K = [K.to(dtype=dtype, device=device) for K in self.K]
         new.dof_ancestor_mask = self.dof_ancestor_mask.to(device=device)
-        new._cpp = None
-        for cache in ("_casts", "_gravity_acc", "_cpp_deriv_flat"):  # derived from the old tensors
+        new._cpp = None  # the packing of torch_cmtm._cpp.packed
+        for cache in ("_casts", "_gravity_acc"):  # derived from the old tensors
             new.__dict__.pop(cache, None)
         return new
 

@@ -8,17 +8,24 @@ import torch
 
 from .model import Model
 
-__all__ = ["check_state", "model_for"]
+__all__ = ["check_state", "model_for", "gravity_acc", "base_acc_row"]
+
+
+def _compiling() -> bool:
+    """Under torch.compile tracing: shapes are static, values are not (no data-dependent checks)."""
+    return torch.compiler.is_compiling()
 
 
 def _wrapped(t: torch.Tensor) -> bool:
     """Inside torch.func transforms values cannot be inspected (no data-dependent checks there)."""
-    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+    return not _compiling() and torch._C._functorch.is_functorch_wrapped_tensor(t)
 
 
 def _all_finite(x: torch.Tensor) -> bool:
-    """No NaN/inf in x. CPU tensors are checked through a zero-copy numpy view (a few us cheaper per
-    call than two torch ops, which matters for single-state calls)."""
+    """No NaN/inf in x (always true while torch.compile traces: the check needs values). CPU tensors are
+    checked through a zero-copy numpy view (a few us cheaper per call than two torch ops)."""
+    if _compiling():
+        return True
     if x.device.type == "cpu":
         return bool(np.isfinite(x.detach().numpy()).all())
     return bool(torch.isfinite(x).all())
@@ -88,14 +95,22 @@ def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str]
     return m, q, qd, qdd
 
 
+def base_acc_row(model: Model) -> torch.Tensor:
+    """The model's own base acceleration ``[-g; 0]`` (6,), built once (rebuilt if ``model.gravity`` changes)."""
+    g = model.gravity
+    if _compiling():
+        return torch.cat((-g, torch.zeros_like(g)), -1)
+    cached = model.__dict__.get("_gravity_acc")
+    if cached is None or cached[0] is not g or cached[1] != g._version:
+        cached = model._gravity_acc = (g, g._version, torch.cat((-g, torch.zeros_like(g)), -1))
+    return cached[2]
+
+
 def gravity_acc(model: Model, gravity, like: torch.Tensor) -> torch.Tensor:
-    """The base acceleration ``[-g; 0]`` (DESIGN.md), gravity overridable per call."""
+    """The base acceleration ``[-g; 0]`` (the conventions page, docs/conventions.md), gravity overridable
+    per call, expanded to the batch of ``like``."""
     if gravity is None:  # the model's own (cast with the model): built once
-        g = model.gravity
-        cached = model.__dict__.get("_gravity_acc")
-        if cached is None or cached[0] is not g or cached[1] != g._version:  # rebuilt if gravity changes
-            cached = model._gravity_acc = (g, g._version, torch.cat((-g, torch.zeros_like(g)), -1))
-        return cached[2].expand(like.shape[:-1] + (6,))
+        return base_acc_row(model).expand(like.shape[:-1] + (6,))
     g = torch.as_tensor(gravity, dtype=like.dtype, device=like.device)
     if g.shape[-1:] != (3,):
         raise ValueError(f"gravity must have shape (3,) (or (..., 3)), got {tuple(g.shape)}")

@@ -60,7 +60,8 @@ def external_wrench_from(model: Model, bs: BodyStates, fj: torch.Tensor) -> torc
 def zmp_from_wrench(F: torch.Tensor, plane_height=0.0, eps: float = 1e-9) -> torch.Tensor:
     """Eq. (40) on the plane z = h: ``x = -(n_y - h f_x)/f_z``, ``y = (n_x + h f_y)/f_z``."""
     fz = F[..., 2]
-    if not torch._C._functorch.is_functorch_wrapped_tensor(fz) and bool((fz.abs() <= eps).any()):
+    if not torch.compiler.is_compiling() and not torch._C._functorch.is_functorch_wrapped_tensor(fz) \
+            and bool((fz.abs() <= eps).any()):
         raise ValueError("zmp: the vertical component of the external wrench is (close to) zero "
                          f"(min |f_z| = {float(fz.abs().min()):.3g} N): the ZMP is undefined "
                          "(no gravity, or a free fall?)")

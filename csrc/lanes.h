@@ -1,0 +1,208 @@
+// Batch lanes: W samples evaluated at once in structure-of-arrays form.
+//
+// Every per-body step of the recursions (recursion.h, derivatives.h, small_matrix.h) is a template on its
+// value type V: either the scalar T (one sample, the reference path, also used for a batch's tail) or a
+// pack of W scalars, one lane per sample (GCC/Clang vector extensions: + - * / and comparisons act
+// lane-wise, scalars broadcast). The model's constants stay scalars. W follows the build: 8 doubles /
+// 16 floats with AVX-512, 4 / 8 with AVX2, 1 (scalar only) for the portable build.
+//
+// The batch driver (batch_for) groups samples in fixed W-blocks by absolute index, so which samples share a
+// block never depends on how at::parallel_for splits the work: results are bitwise independent of the
+// thread count. Data-dependent branches become lane-wise selects (sel); sin/cos of a pack is evaluated by
+// Cody-Waite range reduction and the minimax polynomials of Cephes (about 1 ulp), lanes with very large
+// arguments by libm.
+#pragma once
+
+#include <ATen/Parallel.h>
+
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <type_traits>
+#include <vector>
+
+#include "small_matrix.h"
+
+namespace tcm {
+namespace lanes {
+
+#if defined(__AVX512F__)
+constexpr int kBytes = 64;
+#elif defined(__AVX2__)
+constexpr int kBytes = 32;
+#else
+constexpr int kBytes = 0;  // portable build: scalar path only
+#endif
+
+// Lanes per pack for scalar type T (1: no packs).
+template <typename T> constexpr int width() { return kBytes ? kBytes / int(sizeof(T)) : 1; }
+
+template <typename T, int W> struct PackOf { typedef T type __attribute__((vector_size(sizeof(T) * W))); };
+template <typename T> using Pack = typename PackOf<T, (kBytes ? kBytes : 16) / int(sizeof(T))>::type;
+template <typename T> using IntPack =
+    typename PackOf<std::conditional_t<sizeof(T) == 8, int64_t, int32_t>, (kBytes ? kBytes : 16) / int(sizeof(T))>::type;
+
+// Which value type a generic kernel body is instantiated for.
+template <typename V> struct Tag { using type = V; };
+
+template <typename V> constexpr bool is_pack() { return !std::is_arithmetic<V>::value; }
+
+// The scalar type of a lane value.
+template <typename V, typename = void> struct ScalarOf { using type = V; };
+template <typename V> struct ScalarOf<V, std::enable_if_t<!std::is_arithmetic<V>::value>> {
+  using type = std::remove_cv_t<std::remove_reference_t<decltype(std::declval<V&>()[0])>>;
+};
+template <typename V> using scalar_t = typename ScalarOf<V>::type;
+template <typename V> constexpr int lanes_of() { return is_pack<V>() ? int(sizeof(V) / sizeof(scalar_t<V>)) : 1; }
+
+template <typename V> inline V vsqrt(V x) {
+  if constexpr (is_pack<V>()) {
+    V r;
+    for (int i = 0; i < lanes_of<V>(); ++i) r[i] = std::sqrt(x[i]);
+    return r;
+  } else {
+    return std::sqrt(x);
+  }
+}
+
+template <typename M> inline bool any(M m) {
+  if constexpr (std::is_arithmetic<M>::value || std::is_same<M, bool>::value) {
+    return bool(m);
+  } else {
+    bool r = false;
+    for (int i = 0; i < int(sizeof(M) / sizeof(m[0])); ++i) r |= (m[i] != 0);
+    return r;
+  }
+}
+
+namespace detail {
+
+// Cephes sin.c / sinf.c: octant j of |x| (made even), z = |x| - j pi/4 in three parts, polynomials on
+// [-pi/4, pi/4].
+template <typename V>
+inline void sincos_pack(V x, V* s, V* c) {
+  using T = scalar_t<V>;
+  using I = IntPack<T>;
+  constexpr bool dbl = sizeof(T) == 8;
+  const T fopi = T(1.27323954473516268615), big = dbl ? T(1e7) : T(8192);
+  const T dp1 = dbl ? T(7.85398125648498535156E-1) : T(0.78515625);
+  const T dp2 = dbl ? T(3.77489470793079817668E-8) : T(2.4187564849853515625e-4);
+  const T dp3 = dbl ? T(2.69515142907905952645E-15) : T(3.77489497744594108e-8);
+  const V ax = x < T(0) ? -x : x;
+  if (any(ax > big)) {  // beyond the reduction's exact range (rare): libm lane by lane
+    for (int i = 0; i < lanes_of<V>(); ++i) {
+      T si, ci;
+      sm::sin_cos(x[i], &si, &ci);
+      (*s)[i] = si;
+      (*c)[i] = ci;
+    }
+    return;
+  }
+  I j = __builtin_convertvector(ax * fopi, I);
+  j += j & 1;
+  const V y = __builtin_convertvector(j, V);
+  const V z = ((ax - y * dp1) - y * dp2) - y * dp3;
+  const V zz = z * z;
+  V ps, pc;
+  if constexpr (dbl) {
+    ps = z + z * zz * (((((T(1.58962301576546568060E-10) * zz - T(2.50507477628578072866E-8)) * zz +
+                           T(2.75573136213857245213E-6)) * zz - T(1.98412698295895385996E-4)) * zz +
+                         T(8.33333333332211858878E-3)) * zz - T(1.66666666666666307295E-1));
+    pc = T(1) - T(0.5) * zz + zz * zz * (((((T(-1.13585365213876817300E-11) * zz + T(2.08757008419747316778E-9)) * zz -
+                                          T(2.75573141792967388112E-7)) * zz + T(2.48015872888517045348E-5)) * zz -
+                                        T(1.38888888888730564116E-3)) * zz + T(4.16666666666665929218E-2));
+  } else {
+    ps = ((T(-1.9515295891E-4) * zz + T(8.3321608736E-3)) * zz - T(1.6666654611E-1)) * zz * z + z;
+    pc = ((T(2.443315711809948E-005) * zz - T(1.388731625493765E-003)) * zz + T(4.166664568298827E-002)) * zz * zz -
+         T(0.5) * zz + T(1);
+  }
+  const I swap = (j & 2) != 0, neg4 = (j & 4) != 0;
+  const I neg_s = neg4 ^ (x < T(0)), neg_c = neg4 ^ swap;
+  const V sv = swap ? pc : ps, cv = swap ? ps : pc;
+  *s = neg_s ? -sv : sv;
+  *c = neg_c ? -cv : cv;
+}
+
+}  // namespace detail
+
+// sin and cos of every lane (libm's sincos for a scalar: the reference path).
+template <typename V> inline void sin_cos(V x, V* s, V* c) {
+  if constexpr (is_pack<V>()) detail::sincos_pack(x, s, c); else sm::sin_cos(x, s, c);
+}
+
+// ---- moving samples between the row-major batch (N, n) and lanes --------------------------------------
+
+// out[i] = lanes of x[(n0 + l) * stride + i], i < n; returns true when any value is NaN or inf.
+template <typename V>
+inline bool load(const scalar_t<V>* x, int64_t stride, int64_t n0, int64_t n, V* out) {
+  if constexpr (is_pack<V>()) {
+    constexpr int W = lanes_of<V>();
+    V acc{};
+    for (int64_t i = 0; i < n; ++i) {
+      V v;
+      for (int l = 0; l < W; ++l) v[l] = x[(n0 + l) * stride + i];
+      out[i] = v;
+      acc += v - v;  // 0 for finite lanes, NaN otherwise
+    }
+    return any(acc != acc);
+  } else {
+    scalar_t<V> acc = 0;
+    for (int64_t i = 0; i < n; ++i) {
+      out[i] = x[n0 * stride + i];
+      acc += out[i] - out[i];
+    }
+    return acc != acc;
+  }
+}
+
+// x[(n0 + l) * stride + i] = lanes of v[i], i < n; one output row at a time (contiguous stores: the
+// full Jacobians write 35 KB per Talos state).
+template <typename V>
+inline void store(const V* v, int64_t n, scalar_t<V>* x, int64_t stride, int64_t n0) {
+  if constexpr (is_pack<V>()) {
+    for (int l = 0; l < lanes_of<V>(); ++l) {
+      scalar_t<V>* row = x + (n0 + l) * stride;
+      for (int64_t i = 0; i < n; ++i) row[i] = v[i][l];
+    }
+  } else {
+    for (int64_t i = 0; i < n; ++i) x[n0 * stride + i] = v[i];
+  }
+}
+
+// A per-thread scratch buffer of n values of type V (reused across calls; kernels carve it up).
+template <typename V> inline V* scratch(size_t n) {
+  thread_local std::vector<V> buf;
+  if (buf.size() < n) buf.resize(n);
+  return buf.data();
+}
+
+// body(Tag<Pack<T>>{}, n0) for every full block of W samples (n0 = k W), body(Tag<T>{}, n) for each of the
+// remaining samples, in parallel over those units.
+template <typename T, typename Body>
+inline void batch_for(int64_t N, Body&& body) {
+  constexpr int W = width<T>();
+  const int64_t nfull = W > 1 ? N / W : 0, nunits = nfull + (N - nfull * W);
+  at::parallel_for(0, nunits, 1, [&](int64_t u0, int64_t u1) {
+    for (int64_t u = u0; u < u1; ++u) {
+      if constexpr (W > 1) {
+        if (u < nfull) {
+          body(Tag<Pack<T>>{}, u * W);
+          continue;
+        }
+      }
+      body(Tag<T>{}, nfull * W + (u - nfull));
+    }
+  });
+}
+
+// Set from any thread when a kernel met a non-finite input.
+struct Flag {
+  std::atomic<bool> bad{false};
+  void operator|=(bool b) {
+    if (b) bad.store(true, std::memory_order_relaxed);
+  }
+  explicit operator bool() const { return bad.load(); }
+};
+
+}  // namespace lanes
+}  // namespace tcm

@@ -1,0 +1,96 @@
+"""Fake (meta) implementations of the C++ custom operators ``torch.ops.torch_cmtm.*``.
+
+``torch.compile`` traces a call to a custom operator with fake tensors: it needs the shapes and dtypes of
+the outputs without running the kernel. Each function below gives them from the input shapes (the model
+enters only through sizes: ``nv`` from ``qd``, ``nb`` / ``nl`` from explicit arguments or per-body inputs),
+mirroring the allocations at the end of each csrc/*.cpp file. Registered once, when the extension loads
+(:mod:`torch_cmtm._cpp`).
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["register"]
+
+_DONE = False
+
+
+def register() -> None:
+    """Register every fake implementation (idempotent)."""
+    global _DONE
+    if _DONE:
+        return
+    _DONE = True
+    reg = lambda name: torch.library.register_fake(f"torch_cmtm::{name}")
+    e = torch.empty_like
+
+    def new(x, *shape):
+        return x.new_empty(shape)
+
+    def three(qd):
+        return e(qd), e(qd), e(qd)
+
+    @reg("check_model")
+    def _check_model(ints, reals):
+        return None
+
+    @reg("rnea")
+    def _rnea(ints, reals, q, qd, qdd, base_acc):
+        return e(qd)
+
+    @reg("external_wrench")
+    def _external_wrench(ints, reals, q, qd, qdd, base_acc):
+        return new(qd, qd.shape[0], 6)
+
+    @reg("forward")
+    def _forward(ints, reals, q, qd, qdd, base_acc, with_forces, nb):
+        N = qd.shape[0]
+        mats = [new(qd, N, nb, 3, 3), new(qd, N, nb, 3)] * 2 + [new(qd, N, nb, 6) for _ in range(4)]
+        forces = [new(qd, N, nb, 6), new(qd, N, nb, 6)] if with_forces else [new(qd, 0), new(qd, 0)]
+        return tuple(mats + forces)
+
+    @reg("link_kinematics")
+    def _link_kinematics(ints, reals, q, qd, qdd, nl):
+        N = qd.shape[0]
+        return new(qd, N, nl, 3, 3), new(qd, N, nl, 3), new(qd, N, nl, 6), new(qd, N, nl, 6)
+
+    @reg("mass_matrix")
+    def _mass_matrix(ints, reals, q):
+        return new(q, q.shape[0], q.shape[1], q.shape[1])
+
+    @reg("rnea_vjp")
+    def _rnea_vjp(ints, reals, q, qd, qdd, base_acc, g_tau, g_F):
+        return three(qd)
+
+    @reg("link_vjp")
+    def _link_vjp(ints, reals, q, qd, qdd, gR, gp, gv, ga):
+        return three(qd)
+
+    @reg("fk_vjp")
+    def _fk_vjp(ints, reals, R, Rr, pr, vp, ap, qd, gR, gp, gv, ga):
+        return three(qd)
+
+    @reg("dynamics_vjp")
+    def _dynamics_vjp(ints, reals, Rr, pr, v, vp, ap, fj, qd, g_tau, g_F):
+        return three(qd)
+
+    @reg("coordinate_grad")
+    def _coordinate_grad(ints, reals, q, g):
+        return e(g)
+
+    def jac(qd):
+        N, nv = qd.shape
+        return new(qd, N, 3, nv, nv), new(qd, N, 3, 6, nv)
+
+    @reg("rnea_jacobians")
+    def _rnea_jacobians(ints, reals, q, qd, qdd, base_acc):
+        return jac(qd)
+
+    @reg("dynamics_jacobians")
+    def _dynamics_jacobians(ints, reals, R, p, v, vp, ap, fj, qd):
+        return jac(qd)
+
+    @reg("state_jacobians")
+    def _state_jacobians(ints, reals, Rr, pr, vp, ap, qd):
+        N, nv = qd.shape
+        return new(qd, N, Rr.shape[1], 3, 18, nv)
