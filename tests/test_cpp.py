@@ -29,34 +29,51 @@ def test_extension_loaded():
     assert _cpp.load_error() is None, f"torch_cmtm._C failed to load: {_cpp.load_error()!r}"
     assert _cpp._C is not None
     assert _cpp.available() == (not FORCED)
-    # the AVX2 + FMA build is the one taken where torch says the CPU supports it (a broken build of it
-    # must not hide behind the portable one), and both builds give the same numbers
-    capable = torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")
-    assert _cpp.variant() == ("avx2" if capable else "portable")
+    # the widest build torch says the CPU supports is the one taken (a broken build of it must not hide
+    # behind a narrower one), and every build gives the same numbers (below)
+    cap = torch.backends.cpu.get_cpu_capability()
+    assert _cpp.variant() == {"AVX512": "avx512", "AVX2": "avx2"}.get(cap, "portable")
 
 
-def test_portable_and_avx2_builds_agree():
-    if _cpp.variant() != "avx2":
-        pytest.skip("the AVX2 build is not used on this CPU")
+def test_every_kernel_is_a_custom_operator():
+    """One binding mechanism: the kernels are torch.ops.torch_cmtm.* with schemas, the module has none."""
+    for name in ("rnea", "external_wrench", "forward", "link_kinematics", "mass_matrix", "check_model",
+                 "rnea_vjp", "link_vjp", "fk_vjp", "dynamics_vjp", "coordinate_grad", "rnea_jacobians",
+                 "dynamics_jacobians", "state_jacobians"):
+        op = getattr(torch.ops.torch_cmtm, name)
+        assert op.default._schema.name == f"torch_cmtm::{name}"
+    assert not [k for k in vars(_cpp._C) if not k.startswith("__")]
+
+
+def test_builds_agree():
+    """The portable (scalar), AVX2 and AVX-512 (lanes) builds give the same numbers, each loaded in its own
+    process with torch's reported capability overridden (ATEN_CPU_CAPABILITY)."""
+    cap = torch.backends.cpu.get_cpu_capability()
+    caps = {"AVX512": ["", "avx2", "default"], "AVX2": ["", "default"]}.get(cap)
+    if caps is None:
+        pytest.skip("only the portable build runs on this CPU")
     import subprocess
     import sys
+    import tempfile
     code = ("import torch, sys; sys.path.insert(0, 'tests'); import torch_cmtm as tc; "
             "from torch_cmtm import _cpp; from oracles import load_pair, random_state; "
-            "m, _ = load_pair('talos'); q, qd, qdd = (torch.tensor(x) for x in random_state(m, 8, seed=1)); "
-            "torch.save((_cpp.variant(), tc.inverse_dynamics(m, q, qd, qdd), "
-            "tc.inverse_dynamics_jacobians(m, q, qd, qdd)[0]), sys.argv[1])")
-    import tempfile
+            "m, _ = load_pair('talos'); q, qd, qdd = (torch.tensor(x) for x in random_state(m, 21, seed=1)); "
+            "x = q.clone().requires_grad_(); (tc.inverse_dynamics(m, x, qd, qdd) ** 2).sum().backward(); "
+            "torch.save((_cpp.variant(), tc.inverse_dynamics(m, q, qd, qdd), x.grad, tc.mass_matrix(m, q), "
+            "tc.forward_kinematics(m, q, qd, qdd).dv, tc.inverse_dynamics_jacobians(m, q, qd, qdd)[0]), sys.argv[1])")
     with tempfile.TemporaryDirectory() as d:
         outs = []
-        for cap in ("", "default"):
-            env = dict(os.environ, ATEN_CPU_CAPABILITY=cap) if cap else dict(os.environ)
-            path = os.path.join(d, f"out{cap}.pt")
+        for c in caps:
+            env = dict(os.environ, ATEN_CPU_CAPABILITY=c) if c else dict(os.environ)
+            path = os.path.join(d, f"out{c}.pt")
             subprocess.run([sys.executable, "-c", code, path], check=True, env=env,
                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
             outs.append(torch.load(path))
-    assert [o[0] for o in outs] == ["avx2", "portable"]
-    for a, b in zip(outs[0][1:], outs[1][1:]):
-        assert torch.allclose(a, b, rtol=1e-12, atol=1e-9)
+    want = {"": _cpp.variant(), "avx2": "avx2", "default": "portable"}
+    assert [o[0] for o in outs] == [want[c] for c in caps]
+    for o in outs[1:]:
+        for a, b in zip(outs[0][1:], o[1:]):
+            assert_close(a, b, 1e-13)
 
 
 # ---- models -------------------------------------------------------------------------------------------
@@ -296,9 +313,10 @@ def test_wrapper_errors():
 def test_extension_checks():
     """The C++ layer validates on its own (TORCH_CHECK -> RuntimeError), before any pointer arithmetic."""
     m = get_model("panda")
-    ints, reals = _cpp.flat_model(m)
+    ints, reals = _cpp.packed(m)
     q, qd, qdd, ba = random_state(m, (2,), torch.float64)
-    C = _cpp._C
+    C = torch.ops.torch_cmtm
+    nl = len(m.link_names)
     with pytest.raises(RuntimeError, match="q has shape"):
         C.rnea(ints, reals, q[:, :-1], qd, qdd, ba)
     with pytest.raises(RuntimeError, match="2-D"):
@@ -306,17 +324,32 @@ def test_extension_checks():
     with pytest.raises(RuntimeError, match="qdd has shape"):
         C.rnea(ints, reals, q, qd, qdd[:1], ba)
     with pytest.raises(RuntimeError, match="qd has dtype"):
-        C.forward(ints, reals, q, qd.float(), qdd, ba, True)
+        C.forward(ints, reals, q, qd.float(), qdd, ba, True, m.nb)
+    with pytest.raises(RuntimeError, match="bodies"):
+        C.forward(ints, reals, q, qd, qdd, ba, True, m.nb + 1)
     with pytest.raises(RuntimeError, match="q must be float32 or float64"):
         C.mass_matrix(ints, reals, q.to(torch.int64))
     with pytest.raises(RuntimeError, match="base_acc has shape"):
         C.external_wrench(ints, reals, q, qd, qdd, ba[:1])
     with pytest.raises(RuntimeError, match="model reals have"):
-        C.link_kinematics(ints, reals[:-1], q, qd, qdd)
+        C.link_kinematics(ints, reals[:-1], q, qd, qdd, nl)
+    with pytest.raises(RuntimeError, match="links"):
+        C.link_kinematics(ints, reals, q, qd, qdd, nl + 1)
+    for name in ("q", "qd", "qdd"):  # non-finite values: a ValueError from every kernel that takes a state
+        x = dict(q=q.clone(), qd=qd.clone(), qdd=qdd.clone())
+        x[name][1, 2] = float("nan") if name != "qd" else float("inf")
+        with pytest.raises(ValueError, match="non-finite"):
+            C.rnea(ints, reals, x["q"], x["qd"], x["qdd"], ba)
+        with pytest.raises(ValueError, match="non-finite"):
+            C.rnea_vjp(ints, reals, x["q"], x["qd"], x["qdd"], ba, qd, None)
+        with pytest.raises(ValueError, match="non-finite"):
+            C.link_kinematics(ints, reals, x["q"], x["qd"], x["qdd"], nl)
     bad = ints.clone()
     bad[3 + 2] = 5  # body 2's parent after itself
     with pytest.raises(RuntimeError, match="depth-first"):
         C.rnea(bad, reals, q, qd, qdd, ba)
+    with pytest.raises(RuntimeError, match="depth-first"):
+        C.check_model(bad, reals)
     bad = ints.clone()
     bad[3 + m.nb + 1] = 9  # unknown joint type
     with pytest.raises(RuntimeError, match="unknown joint type"):
@@ -324,16 +357,23 @@ def test_extension_checks():
     bad = ints.clone()
     bad[3 + 4 * m.nb] = m.nb  # a link on a body that does not exist
     with pytest.raises(RuntimeError, match="names body"):
-        C.link_kinematics(bad, reals, q, qd, qdd)
+        C.link_kinematics(bad, reals, q, qd, qdd, nl)
     with pytest.raises(RuntimeError, match="int64"):
         C.mass_matrix(ints.int(), reals, q)
 
 
 def test_model_cache_and_inertia_check():
+    """One packing, cached in one place (model._cpp), shared by the forward and derivative kernels."""
+    from torch_cmtm import _cpp_derivatives as cd
+    from torch_cmtm.validation import model_for
+
     m = get_model("sph").to()
     assert m._cpp is None
-    first = _cpp.flat_model(m)
-    assert _cpp.flat_model(m) is first and m._cpp is first
+    first = _cpp.packed(m)
+    assert _cpp.packed(m) is first and m._cpp is first
+    assert cd.flat_model(m, torch.float64) is first
+    m32 = model_for(m, torch.float32, torch.device("cpu"))
+    assert cd.flat_model(m, torch.float32) is m32._cpp and m32._cpp[1].dtype == torch.float32
     assert m.to()._cpp is None  # copies re-pack
     bad = m.to()
     bad.M = bad.M.clone()
@@ -367,3 +407,144 @@ def test_cpu_calls_take_the_cpp_path(monkeypatch):
     x = q.clone().requires_grad_()
     (tc.inverse_dynamics(m, x, qd, qdd).square().sum() + tc.forward_kinematics(m, x).p.sum()).backward()
     assert torch.isfinite(x.grad).all()
+
+
+# ---- batch lanes: every kernel, batch sizes around the lane width, threads ----------------------------
+
+LANE_BATCHES = [0, 1, 3, 4, 7, 8, 9, 16, 17, 35]  # tails of every width (4 / 8 / 16 lanes) and empty
+
+
+def lane_kernels(m, q, qd, qdd, ba, g):
+    """The outputs of every C++ kernel that evaluates samples in lanes, flattened batch (N, ...)."""
+    from torch_cmtm import _cpp_derivatives as cd
+    from torch_cmtm.autograd import tangent_to_coordinate_grad
+
+    bs, fr = _cpp.forward(m, q, qd, qdd, ba, True)
+    L = len(m.link_names)
+    links = _cpp.link_kinematics(m, q, qd, qdd)
+    gq, gqd, gqdd = cd.rnea_vjp(m, q, qd, qdd, ba, g["tau"], g["F"])
+    lq, lqd, lqdd = cd.link_vjp(m, q, qd, qdd, g["R"][..., :L, :, :], g["p"][..., :L, :], g["v"][..., :L, :],
+                                g["a"][..., :L, :])
+    dtau, dF = cd.rnea_jacobians(m, q, qd, qdd, ba)
+    return dict(states=tuple(bs), forces=tuple(fr), tau=_cpp.rnea(m, q, qd, qdd, ba),
+                F=_cpp.external_wrench(m, q, qd, qdd, ba), links=tuple(links), H=_cpp.mass_matrix(m, q),
+                rnea_vjp=(tangent_to_coordinate_grad(m, q, gq), gqd, gqdd),
+                link_vjp=(tangent_to_coordinate_grad(m, q, lq), lqd, lqdd), jac=(dtau, dF))
+
+
+def lane_reference(m, q, qd, qdd, ba, g):
+    """The same from the pure-torch reference; the VJPs by autograd through it (coordinates q)."""
+    from torch_cmtm.algorithms import derivatives as der
+
+    out = all_outputs(m, q, qd, qdd, ba, None)
+    del out["links"]
+    xs = [t.clone().requires_grad_(True) for t in (q, qd, qdd)]
+    bs, fr = ref_forward(m, *xs, ba)
+    tau, F = dyn.torques_from(m, fr.fj), dyn.external_wrench_from(m, bs, fr.fj)
+    gs = torch.autograd.grad((tau * g["tau"]).sum() + (F * g["F"]).sum(), xs, allow_unused=True)
+    out["rnea_vjp"] = tuple(torch.zeros_like(x) if y is None else y for x, y in zip(xs, gs))
+    L = len(m.link_names)
+    xs = [t.clone().requires_grad_(True) for t in (q, qd, qdd)]
+    R, p, v, a = ref_links(m, *xs)
+    out["links"] = tuple(t.detach() for t in (R, p, v, a))
+    loss = sum((t * g[k][..., :L, :] if t.dim() == g[k].dim() else t * g[k][..., :L, :, :]).sum()
+               for t, k in ((p, "p"), (v, "v"), (a, "a"))) + (R * g["R"][..., :L, :, :]).sum()
+    gs = torch.autograd.grad(loss, xs, allow_unused=True)
+    out["link_vjp"] = tuple(torch.zeros_like(x) if y is None else y for x, y in zip(xs, gs))
+    bs, fr = ref_forward(m, q, qd, qdd, ba)
+    out["jac"] = der.dynamics_jacobians(m, bs, fr, qd)
+    return out
+
+
+def lane_cotangents(m, N, dtype, seed):
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.randn((N,) + s, generator=g, dtype=torch.float64).to(dtype)
+    L = len(m.link_names)
+    return dict(tau=r(m.nv), F=r(6), R=r(L, 3, 3), p=r(L, 3), v=r(L, 6), a=r(L, 6))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("name", ["talos", "sph"])
+def test_lanes_every_kernel_every_batch(name, dtype):
+    """Every lane kernel against the torch reference (autograd for the VJPs) for batch sizes around every
+    lane width, the empty batch included: float64 to 1e-13, float32 to the float32 tolerance."""
+    m = get_model(name, dtype)
+    tol = 1e-13 if dtype == torch.float64 else 3e-5
+    for N in LANE_BATCHES:
+        q, qd, qdd, ba = random_state(m, (N,), dtype, seed=N)
+        g = lane_cotangents(m, N, dtype, N)
+        compare(lane_kernels(m, q, qd, qdd, ba, g), lane_reference(m, q, qd, qdd, ba, g), tol)
+
+
+def test_lanes_equal_the_scalar_path():
+    """A sample computed in a block of lanes equals the same sample computed alone (the scalar path)."""
+    m = get_model("sph")
+    N = 35
+    q, qd, qdd, ba = random_state(m, (N,), torch.float64, seed=11)
+    g = lane_cotangents(m, N, torch.float64, 11)
+    full = lane_kernels(m, q, qd, qdd, ba, g)
+    for i in (0, 5, 16, 34):
+        one = lane_kernels(m, q[i:i + 1], qd[i:i + 1], qdd[i:i + 1], ba[i:i + 1],
+                           {k: v[i:i + 1] for k, v in g.items()})
+        for k in one:
+            xs = one[k] if isinstance(one[k], tuple) else (one[k],)
+            ys = full[k] if isinstance(full[k], tuple) else (full[k],)
+            for x, y in zip(xs, ys):
+                if y.numel():
+                    assert_close(x, y[i:i + 1], 1e-13, k)
+
+
+def test_lanes_non_contiguous_and_shared_base_acc():
+    """Strided inputs and the (6,) shared base acceleration through every lane kernel."""
+    m = get_model("talos")
+    N = 13
+    g0 = torch.Generator().manual_seed(12)
+    q = torch.randn(m.nq, N, generator=g0, dtype=torch.float64).T
+    qd = torch.randn(2 * N, m.nv, generator=g0, dtype=torch.float64)[::2]
+    qdd = torch.randn(N, 2 * m.nv, generator=g0, dtype=torch.float64)[:, ::2]
+    ba = torch.tensor([0.1, -0.2, 9.81, 0.3, 0.0, -0.1], dtype=torch.float64)
+    g = lane_cotangents(m, N, torch.float64, 12)
+    g = {k: v.transpose(0, -1).contiguous().transpose(0, -1) for k, v in g.items()}  # non-contiguous too
+    got = lane_kernels(m, q, qd, qdd, ba, g)
+    want = lane_reference(m, *(x.contiguous() for x in (q, qd, qdd)), ba.expand(N, 6),
+                          {k: v.contiguous() for k, v in g.items()})
+    compare(got, want, 1e-13)
+
+
+def test_lanes_threads_bitwise():
+    """1 and 2 threads give bitwise equal results for every lane kernel (fixed blocks by absolute index)."""
+    m = get_model("talos")
+    N = 37
+    q, qd, qdd, ba = random_state(m, (N,), torch.float64, seed=13)
+    g = lane_cotangents(m, N, torch.float64, 13)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = lane_kernels(m, q, qd, qdd, ba, g)
+        torch.set_num_threads(2)
+        two = lane_kernels(m, q, qd, qdd, ba, g)
+    finally:
+        torch.set_num_threads(old)
+    for k in one:
+        xs = one[k] if isinstance(one[k], tuple) else (one[k],)
+        ys = two[k] if isinstance(two[k], tuple) else (two[k],)
+        for x, y in zip(xs, ys):
+            assert torch.equal(x, y), k
+
+
+def test_lane_sincos_accuracy():
+    """The vectorised sin/cos of the lane builds (revolute joints): a one-joint arm's relative rotation
+    against libm's (float64) over a wide range of angles, including the large-argument fallback."""
+    b = tc.ModelBuilder(name="one")
+    b.add_link("base")
+    b.add_link("l1", mass=1.0, com=(0.1, 0, 0), inertia=np.eye(3) * 0.01)
+    b.add_joint("j", "revolute", "base", "l1", axis=(0, 0, 1))
+    m = b.build()
+    ang = torch.cat((torch.linspace(-7, 7, 4001, dtype=torch.float64), torch.tensor([0.0, -0.0, 1e3, -3e5, 2e7, 1e9],
+                                                                                    dtype=torch.float64)))
+    q = ang[:, None]
+    z = torch.zeros_like(q)
+    bs, _ = _cpp.forward(m, q, z, z, torch.zeros(6, dtype=torch.float64), False)
+    Rr = bs.Rr[:, 1]
+    err = max(float((Rr[:, 0, 0] - torch.cos(ang)).abs().max()), float((Rr[:, 1, 0] - torch.sin(ang)).abs().max()))
+    assert err <= 4e-16

@@ -98,11 +98,14 @@ def supports(m, *tensors) -> bool:
     return True
 
 
+@torch._dynamo.assume_constant_result
 def packed(m) -> Tuple[torch.Tensor, torch.Tensor]:
     """The packed ``(ints, reals)`` of ``m`` (csrc/flat_model.h), built once and cached on ``m._cpp``.
 
     For a model in another dtype than the one needed, pack ``validation.model_for(m, dtype, "cpu")``
-    (the cast model is cached on ``m`` and carries its own packing)."""
+    (the cast model is cached on ``m`` and carries its own packing). ``torch.compile`` runs this eagerly
+    while tracing and keeps the result as constants of the graph (a model changed afterwards needs
+    ``torch._dynamo.reset()``)."""
     cached = m.__dict__.get("_cpp")
     if cached is not None:
         return cached

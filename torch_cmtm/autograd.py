@@ -173,11 +173,15 @@ class DynamicsFn(torch.autograd.Function):
         ctx.set_materialize_grads(False)  # the saved intermediates never get (zero-filled) grads
         ctx.mark_non_differentiable(*output[2:])
         ctx.recompute = len(output) == 2
+        ctx.which = which
         ctx.save_for_backward(q, qd, qdd, base_acc, *output[2:])
 
     @staticmethod
     def backward(ctx, g_tau, g_F, *unused):
         _check_no_double_backward(g_tau, g_F)
+        # an output the caller did not ask for is empty; torch.compile may hand it a (zero) grad all the same
+        g_tau = None if ctx.which == "wrench" else g_tau
+        g_F = None if ctx.which == "tau" else g_F
         q, qd, qdd, base_acc, *saved = ctx.saved_tensors
         if g_tau is None and g_F is None:
             return None, None, None, None, None, None
