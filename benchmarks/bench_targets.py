@@ -30,8 +30,24 @@ import torch_cmtm as tc  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 KUKA = os.path.join(os.path.dirname(HERE), "models", "kuka_iiwa.urdf")
 
-# flops of one Talos state (nb = 33 bodies, 32 revolute joints + the free joint), counted in the kernels
-FLOPS = {"rnea": 12.5e3, "vjp": 12.5e3 + 22e3, "jacobians": 12.5e3 + 70e3}
+
+
+def flops(m) -> dict:
+    """Floating-point operations of one state, counted by hand from the kernels' inner loops (an estimate,
+    within ~10 %): rnea ~380 per body (joint transform, motion, inertial force, force balance, K^T); the
+    VJP adds ~670 per body (cotangent sweep forward, state sweep backward); the full Jacobians add ~820
+    per body (world inertia terms of G), ~850 per dof (its columns) and ~90 per pair of dofs (j, k) with j
+    in the subtree of k's body (the row-column products of Eq. 32)."""
+    end = list(range(1, m.nb + 1))
+    for b in range(m.nb - 1, -1, -1):
+        if m.parent[b] >= 0:
+            end[m.parent[b]] = max(end[m.parent[b]], end[b])
+    pairs = sum(m.nqj[b] * sum(m.nqj[c] for c in range(b, end[b])) for b in range(m.nb))
+    rnea = 380.0 * m.nb
+    return {"rnea": rnea, "vjp": rnea + 670.0 * m.nb, "jacobians": rnea + 820.0 * m.nb + 850.0 * m.nv + 90.0 * pairs}
+
+
+PEAK = {torch.float64: 83.2, torch.float32: 166.4}  # GFlop/s of one core: 2.6 GHz x 2 AVX-512 FMA x 8 / 16 lanes
 
 
 def _grad_cost(m, q, qd, qdd):
@@ -70,7 +86,10 @@ def talos(repeat: int):
         t_jac = common.best_of(lambda: tc.inverse_dynamics_jacobians(m, *s), repeat, 1) / B
         rows.append((dt, t_id, t_vjp, t_jac))
     (_, i64, v64, j64), (_, i32, v32, j32) = rows
-    print(f"(a) Talos nv={m.nv}, batch {B}, 1 thread; |tau - rneaInParallel| / |tau| = {err:.1e}")
+    FLOPS = flops(m)
+    print(f"(a) Talos nv={m.nv}, batch {B}, 1 thread; |tau - rneaInParallel| / |tau| = {err:.1e}; flops per "
+          f"state: rnea {FLOPS['rnea']:.0f}, forward + VJP {FLOPS['vjp']:.0f}, Jacobians {FLOPS['jacobians']:.0f}; "
+          f"core peak {PEAK[torch.float64]:.0f} GFlop/s (float64)")
     print(f"  {'what':<52} {'torch_cmtm us':>13} {'reference us':>13} {'ratio':>7} {'GFlop/s':>8}")
     line = lambda name, a, b, fl: print(f"  {name:<52} {a * 1e6:13.3f} {b * 1e6:13.3f} {a / b:7.3f} "
                                         f"{fl / a * 1e-9:8.1f}")

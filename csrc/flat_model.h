@@ -156,16 +156,37 @@ inline at::Tensor check_base_acc(const at::Tensor& ba, const char* fn, int64_t N
 }
 
 // The inputs of every kernel that runs the forward recursion: q, qd, qdd (N, nv) and the base
-// acceleration, validated against the model and made contiguous.
+// acceleration, validated against the model and made contiguous. With one_state, q, qd, qdd may also be
+// a single state (nv,) (single: N = 1; the caller returns its output without the batch dim).
 struct StateInputs {
   int64_t N = 0, nv = 0, ba_stride = 0;
+  bool single = false;
   at::Tensor q, qd, qdd, ba;
 };
 
 inline StateInputs check_state_inputs(const char* fn, const at::Tensor& ints, const at::Tensor& reals,
                                       const at::Tensor& q, const at::Tensor& qd, const at::Tensor& qdd,
-                                      const at::Tensor& base_acc) {
+                                      const at::Tensor& base_acc, bool one_state = false) {
   StateInputs s;
+  if (one_state && q.dim() == 1) {  // one state: N = 1, no reshapes (the sizes are all that differ)
+    check_flat_model(ints, reals);
+    s.single = true;
+    s.N = 1;
+    s.nv = ints.data_ptr<int64_t>()[1];
+    auto one = [&](const at::Tensor& x, const char* name) {
+      TORCH_CHECK(x.device().is_cpu(), fn, ": ", name, " must be a CPU tensor, got device ", x.device());
+      TORCH_CHECK(x.scalar_type() == reals.scalar_type(), fn, ": ", name, " has dtype ", x.scalar_type(),
+                  " but the model is ", reals.scalar_type(), " (cast the model with model.to(dtype))");
+      TORCH_CHECK(x.dim() == 1 && x.size(0) == s.nv, fn, ": ", name, " has shape ", x.sizes(), ", expected (",
+                  s.nv, ",)");
+      return x.contiguous();
+    };
+    s.q = one(q, "q");
+    s.qd = one(qd, "qd");
+    s.qdd = one(qdd, "qdd");
+    s.ba = check_base_acc(base_acc, fn, 1, reals, &s.ba_stride);
+    return s;
+  }
   s.N = check_q(ints, reals, q, fn);
   s.nv = ints.data_ptr<int64_t>()[1];
   s.q = q.contiguous();

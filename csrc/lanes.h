@@ -132,21 +132,66 @@ template <typename V> inline void sin_cos(V x, V* s, V* c) {
 
 // ---- moving samples between the row-major batch (N, n) and lanes --------------------------------------
 
+namespace detail {
+
+#if defined(__GNUC__) && !defined(__clang__)
+constexpr bool kShuffle = true;
+// Transposes the W x W block r[0..W) in place (row i, lane c -> row c, lane i): log2 W stages, each swapping
+// the off-diagonal d-blocks of every 2d x 2d block (two shuffles per pair of rows).
+template <typename V>
+inline void transpose(V* r) {
+  using I = IntPack<scalar_t<V>>;
+  constexpr int W = lanes_of<V>();
+  for (int d = 1; d < W; d <<= 1) {
+    I lo, hi;
+    for (int c = 0; c < W; ++c) {
+      lo[c] = (c & d) ? W + c - d : c;
+      hi[c] = (c & d) ? W + c : c + d;
+    }
+    for (int i = 0; i < W; ++i)
+      if (!(i & d)) {
+        const V x = r[i], y = r[i + d];
+        r[i] = __builtin_shuffle(x, y, lo);
+        r[i + d] = __builtin_shuffle(x, y, hi);
+      }
+  }
+}
+#else
+constexpr bool kShuffle = false;
+template <typename V> inline void transpose(V*) {}
+#endif
+
+}  // namespace detail
+
 // out[i] = lanes of x[(n0 + l) * stride + i], i < n; returns true when any value is NaN or inf.
+// W x W blocks go through a register transpose (W contiguous loads instead of W^2 scalar ones).
 template <typename V>
 inline bool load(const scalar_t<V>* x, int64_t stride, int64_t n0, int64_t n, V* out) {
+  using T = scalar_t<V>;
   if constexpr (is_pack<V>()) {
     constexpr int W = lanes_of<V>();
     V acc{};
-    for (int64_t i = 0; i < n; ++i) {
+    int64_t i0 = 0;
+    if constexpr (detail::kShuffle) {
+      for (; i0 + W <= n; i0 += W) {
+        V blk[W];
+        for (int l = 0; l < W; ++l) __builtin_memcpy(&blk[l], x + (n0 + l) * stride + i0, sizeof(V));
+        detail::transpose(blk);
+        for (int j = 0; j < W; ++j) {
+          out[i0 + j] = blk[j];
+          acc += blk[j] - blk[j];  // 0 for finite lanes, NaN otherwise
+        }
+      }
+    }
+    for (int64_t i = i0; i < n; ++i) {
       V v;
       for (int l = 0; l < W; ++l) v[l] = x[(n0 + l) * stride + i];
       out[i] = v;
-      acc += v - v;  // 0 for finite lanes, NaN otherwise
+      acc += v - v;
     }
     return any(acc != acc);
   } else {
-    scalar_t<V> acc = 0;
+    T acc = 0;
     for (int64_t i = 0; i < n; ++i) {
       out[i] = x[n0 * stride + i];
       acc += out[i] - out[i];
@@ -155,14 +200,24 @@ inline bool load(const scalar_t<V>* x, int64_t stride, int64_t n0, int64_t n, V*
   }
 }
 
-// x[(n0 + l) * stride + i] = lanes of v[i], i < n; one output row at a time (contiguous stores: the
-// full Jacobians write 35 KB per Talos state).
+// x[(n0 + l) * stride + i] = lanes of v[i], i < n: W x W blocks through a register transpose, then
+// contiguous row stores (the full Jacobians write 35 KB per Talos state).
 template <typename V>
 inline void store(const V* v, int64_t n, scalar_t<V>* x, int64_t stride, int64_t n0) {
   if constexpr (is_pack<V>()) {
-    for (int l = 0; l < lanes_of<V>(); ++l) {
+    constexpr int W = lanes_of<V>();
+    int64_t i0 = 0;
+    if constexpr (detail::kShuffle) {
+      for (; i0 + W <= n; i0 += W) {
+        V blk[W];
+        for (int j = 0; j < W; ++j) blk[j] = v[i0 + j];
+        detail::transpose(blk);
+        for (int l = 0; l < W; ++l) __builtin_memcpy(x + (n0 + l) * stride + i0, &blk[l], sizeof(V));
+      }
+    }
+    for (int l = 0; l < W; ++l) {
       scalar_t<V>* row = x + (n0 + l) * stride;
-      for (int64_t i = 0; i < n; ++i) row[i] = v[i][l];
+      for (int64_t i = i0; i < n; ++i) row[i] = v[i][l];
     }
   } else {
     for (int64_t i = 0; i < n; ++i) x[n0 * stride + i] = v[i];

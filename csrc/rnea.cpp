@@ -3,7 +3,8 @@
 // and tau_b = K_b^T f_b^{p(b)} (Eq. 36), or the external wrench F_ex (Eq. 39). W samples per step
 // (lanes.h); nothing per body is written to memory outside a per-thread scratch buffer.
 //
-// Registered as torch.ops.torch_cmtm.rnea / external_wrench (schemas at the end).
+// Registered as torch.ops.torch_cmtm.rnea / external_wrench (schemas at the end): q, qd, qdd (N, nv), or
+// one state (nv,) (then tau is (nv,), F_ex (6,): no reshapes in Python for single-state calls).
 #include <ATen/Dispatch.h>
 #include <ATen/ops/empty.h>
 #include <torch/library.h>
@@ -72,10 +73,11 @@ void rnea_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, cons
 template <bool kWrench>
 at::Tensor run(const char* fn, const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q_,
                const at::Tensor& qd_, const at::Tensor& qdd_, const at::Tensor& base_acc_) {
-  const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_);
+  const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_, /*one_state=*/true);
   const int64_t N = in.N, nv = in.nv, bas = in.ba_stride;
   const at::Tensor &q = in.q, &qd = in.qd, &qdd = in.qdd, &ba = in.ba;
-  at::Tensor out = at::empty({N, kWrench ? int64_t(6) : nv}, q.options());
+  const int64_t no = kWrench ? int64_t(6) : nv;
+  at::Tensor out = in.single ? at::empty({no}, q.options()) : at::empty({N, no}, q.options());
   lanes::Flag bad;
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "torch_cmtm_rnea", [&] {
     const auto m = view_model<scalar_t>(ints, reals);

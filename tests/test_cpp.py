@@ -320,7 +320,11 @@ def test_extension_checks():
     with pytest.raises(RuntimeError, match="q has shape"):
         C.rnea(ints, reals, q[:, :-1], qd, qdd, ba)
     with pytest.raises(RuntimeError, match="2-D"):
+        C.mass_matrix(ints, reals, q[0])
+    with pytest.raises(RuntimeError, match="qd has shape"):  # one state (nv,) for all three, or a batch
         C.rnea(ints, reals, q[0], qd, qdd, ba)
+    tau1 = C.rnea(ints, reals, q[1], qd[1], qdd[1], ba[1])
+    assert tau1.shape == (m.nv,) and torch.equal(tau1, C.rnea(ints, reals, q, qd, qdd, ba)[1])
     with pytest.raises(RuntimeError, match="qdd has shape"):
         C.rnea(ints, reals, q, qd, qdd[:1], ba)
     with pytest.raises(RuntimeError, match="qd has dtype"):

@@ -25,6 +25,9 @@ from typing import Tuple
 
 import torch
 
+from .model import Model
+from .validation import base_acc_row, model_for
+
 __all__ = ["available", "variant", "load_error", "supports", "packed", "flat_model", "forward",
            "link_kinematics", "rnea", "external_wrench", "mass_matrix", "rnea_fast"]
 
@@ -242,6 +245,7 @@ def mass_matrix(m, q):
 
 
 _FLOATS = (torch.float32, torch.float64)
+_backend = None  # torch_cmtm.backend, bound on first use (it imports this module)
 
 
 def rnea_fast(model, q, qd, qdd):
@@ -250,13 +254,14 @@ def rnea_fast(model, q, qd, qdd):
     The common call (CPU tensors of one float dtype and the same shape, nothing to differentiate, no
     torch.func transform, the C++ backend on) skips the general validation: the shape and dtype tests
     here are the same, and the kernel itself rejects non-finite values (a ValueError, on which this returns
-    None so that the full path names the offending input). Any other call returns None.
+    None so that the full path names the offending input). The kernel takes one state (nv,) or a batch
+    (N, nv) as they are; other batch shapes are flattened. Any other call returns None.
     """
-    from . import backend
-    from .model import Model
-    from .validation import base_acc_row
-
-    if backend._BACKEND == "torch" or not available() or type(model) is not Model:
+    global _backend
+    if _backend is None:
+        from . import backend as _b
+        _backend = _b
+    if _backend._BACKEND == "torch" or _C is None or _forced_torch or type(model) is not Model:
         return None
     T = torch.Tensor
     if not (isinstance(q, T) and isinstance(qd, T) and isinstance(qdd, T)):
@@ -274,11 +279,15 @@ def rnea_fast(model, q, qd, qdd):
     if model.M.dtype is not dt:
         if dt not in _FLOATS or model.M.device.type != "cpu":
             return None
-        from .validation import model_for
         m = model_for(model, dt, model.M.device)
-    ints, reals = m.__dict__.get("_cpp") or packed(m)
+    d = m.__dict__
+    ints, reals = d.get("_cpp") or packed(m)
+    g, c = m.gravity, d.get("_gravity_acc")  # validation.base_acc_row's cache, read in place
+    ba = c[2] if c is not None and c[0] is g and c[1] == g._version else base_acc_row(m)
     try:
-        tau = _rnea_op(ints, reals, q.reshape(-1, nv), qd.reshape(-1, nv), qdd.reshape(-1, nv), base_acc_row(m))
+        if len(shape) <= 2:
+            return _rnea_op(ints, reals, q, qd, qdd, ba)
+        tau = _rnea_op(ints, reals, q.reshape(-1, nv), qd.reshape(-1, nv), qdd.reshape(-1, nv), ba)
     except ValueError:
         return None
-    return tau if len(shape) == 2 else tau.reshape(shape)
+    return tau.reshape(shape)

@@ -35,12 +35,12 @@ def register() -> None:
         return None
 
     @reg("rnea")
-    def _rnea(ints, reals, q, qd, qdd, base_acc):
+    def _rnea(ints, reals, q, qd, qdd, base_acc):  # (N, nv), or (nv,) for one state
         return e(qd)
 
     @reg("external_wrench")
     def _external_wrench(ints, reals, q, qd, qdd, base_acc):
-        return new(qd, qd.shape[0], 6)
+        return new(qd, *qd.shape[:-1], 6)
 
     @reg("forward")
     def _forward(ints, reals, q, qd, qdd, base_acc, with_forces, nb):
