@@ -46,7 +46,21 @@ def _ext_modules():
     exts = [CppExtension(name=name, sources=sources, include_dirs=[os.path.join(HERE, "csrc")],
                          extra_compile_args=common + flags, extra_link_args=["-fopenmp"])
             for key, name, flags in variants if key in wanted]
-    return exts, {"build_ext": BuildExtension.with_options(use_ninja=True)}
+    base = BuildExtension.with_options(use_ninja=True)
+
+    class BuildVariants(base):
+        """One object folder per variant (the same sources are compiled with different flags): switching
+        variants then rebuilds only what changed."""
+
+        def build_extension(self, ext):
+            temp = self.build_temp
+            self.build_temp = os.path.join(temp, ext.name.rsplit(".", 1)[-1])
+            try:
+                super().build_extension(ext)
+            finally:
+                self.build_temp = temp
+
+    return exts, {"build_ext": BuildVariants}
 
 
 ext_modules, cmdclass = _ext_modules()

@@ -194,7 +194,7 @@ void rnea_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T
   const int64_t nb = m.nb, nv = m.nv;
   std::vector<int64_t> end, vend;
   der::subtree_ends(m, end, vend);
-  lanes::batch_for<T>(N, [&](auto tag, int64_t n0) {
+  auto body = [&](auto tag, int64_t n0) {
     using V = typename decltype(tag)::type;
     const int64_t no = 3 * nv * nv, nw = 18 * nv;
     V* buf = lanes::scratch<V>(72 * nb + 36 * nv + 54 * nb + 3 * nv + 6 + no + nw);
@@ -208,7 +208,16 @@ void rnea_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T
     dynamics_jacobians_sample(m, vend.data(), R, p, v, vp, ap, fj, qdv, Mg, Dg, Row, Sw, Col, o, w);
     lanes::store(o, no, out, no, n0);
     lanes::store(w, nw, wr, nw, n0);
-  });
+  };
+  // A block's output (3 nv^2 values per lane) must stay in the core's L2 cache: for large trees (nv ~ 100)
+  // the lanes would thrash it, and the scalar path is faster. The choice depends on the model only.
+  if (3 * nv * nv * lanes::width<T>() * int64_t(sizeof(T)) <= (int64_t(1) << 20)) {
+    lanes::batch_for<T>(N, body);
+  } else {
+    at::parallel_for(0, N, 1, [&](int64_t b, int64_t e) {
+      for (int64_t n = b; n < e; ++n) body(lanes::Tag<T>{}, n);
+    });
+  }
 }
 
 // state_jacobians: J_(b,k) = X^_b J_(p,k) for ancestors' dofs k (Eq. 25), J_(b,b) for b's own (Eq. 27).

@@ -552,3 +552,21 @@ def test_lane_sincos_accuracy():
     Rr = bs.Rr[:, 1]
     err = max(float((Rr[:, 0, 0] - torch.cos(ang)).abs().max()), float((Rr[:, 1, 0] - torch.sin(ang)).abs().max()))
     assert err <= 4e-16
+
+
+def test_jacobians_of_a_large_tree():
+    """A tree whose block of lane outputs would not fit the L2 cache (nv = 110) takes the scalar path of
+    rnea_jacobians: same numbers as the reference, in lanes-sized and odd batches."""
+    from torch_cmtm import _cpp_derivatives as cd
+    from torch_cmtm.algorithms import derivatives as der
+
+    b = tc.ModelBuilder(name="chain110")
+    b.add_link("l0", mass=1.0, com=(0, 0, 0.05), inertia=np.eye(3) * 0.01)
+    for i in range(1, 111):
+        b.add_link(f"l{i}", mass=0.5, com=(0.01, 0.0, 0.05), inertia=np.diag([0.01, 0.012, 0.005]))
+        b.add_joint(f"j{i}", "revolute", f"l{i - 1}", f"l{i}", xyz=(0, 0.02, 0.1), axis=[(1, 0, 0), (0, 1, 0)][i % 2])
+    m = b.build()
+    q, qd, qdd, ba = random_state(m, (9,), torch.float64, seed=14)
+    bs, fr = ref_forward(m, q, qd, qdd, ba)
+    for got, want in zip(cd.rnea_jacobians(m, q, qd, qdd, ba), der.dynamics_jacobians(m, bs, fr, qd)):
+        assert_close(got, want, 1e-12, "jacobians")
