@@ -64,6 +64,7 @@ if _C is not None:
     # OpOverloads: about half the Python cost per call of the overload packets
     _rnea_op, _wrench_op = _OPS.rnea.default, _OPS.external_wrench.default
     _forward_op, _links_op, _mass_op = _OPS.forward.default, _OPS.link_kinematics.default, _OPS.mass_matrix.default
+    _rnea_call = _rnea_op._op  # the C++ callable behind the overload (one Python frame less per call)
 
 
 def available() -> bool:
@@ -286,8 +287,8 @@ def rnea_fast(model, q, qd, qdd):
     ba = c[2] if c is not None and c[0] is g and c[1] == g._version else base_acc_row(m)
     try:
         if len(shape) <= 2:
-            return _rnea_op(ints, reals, q, qd, qdd, ba)
-        tau = _rnea_op(ints, reals, q.reshape(-1, nv), qd.reshape(-1, nv), qdd.reshape(-1, nv), ba)
+            return _rnea_call(ints, reals, q, qd, qdd, ba)
+        tau = _rnea_call(ints, reals, q.reshape(-1, nv), qd.reshape(-1, nv), qdd.reshape(-1, nv), ba)
     except ValueError:
         return None
     return tau.reshape(shape)
