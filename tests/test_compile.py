@@ -69,11 +69,11 @@ def test_compiled_kernels_are_the_custom_ops(talos):
     seen = []
 
     def backend(gm, inputs):
-        from torch._functorch.aot_autograd import aot_module_simplified
+        from torch._functorch.aot_autograd import aot_module_simplified, make_boxed_func
 
         def record(g, _):
             seen.extend(str(n.target) for n in g.graph.nodes if n.op == "call_function")
-            return g
+            return make_boxed_func(g)
         return aot_module_simplified(gm, inputs, fw_compiler=record, bw_compiler=record)
 
     cf = torch.compile(_loss(m), fullgraph=True, backend=backend)
