@@ -570,3 +570,18 @@ def test_jacobians_of_a_large_tree():
     bs, fr = ref_forward(m, q, qd, qdd, ba)
     for got, want in zip(cd.rnea_jacobians(m, q, qd, qdd, ba), der.dynamics_jacobians(m, bs, fr, qd)):
         assert_close(got, want, 1e-12, "jacobians")
+
+
+def test_forward_kinematics_gradient_through_the_link_kernels():
+    """forward_kinematics with grad takes LinkKinematicsFn (C++ forward + link VJP kernel); gradcheck on a
+    model with spherical, prismatic, revolute and free joints (rotation-vector coordinates) and every output."""
+    from torch_cmtm import backend
+
+    m = get_model("sph")
+    q, qd, qdd, _ = random_state(m, (3,), torch.float64, seed=15, scale=0.7)
+    xs = tuple(t.clone().requires_grad_(True) for t in (q, qd, qdd))
+    assert backend.fused_dynamics_ok(*xs)
+    fk = tc.forward_kinematics(m, *xs)
+    assert type(fk.p.grad_fn).__name__.startswith("LinkKinematicsFn")
+    f = lambda a, b, c: tuple(tc.forward_kinematics(m, a, b, c))
+    assert torch.autograd.gradcheck(f, xs, eps=1e-6, atol=1e-7, rtol=1e-6)

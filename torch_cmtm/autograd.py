@@ -9,6 +9,7 @@ Two Functions cover every public quantity:
 These Functions are the one autograd path of the library: eager autograd, ``torch.func`` and
 ``torch.compile`` (which traces them, and the C++ custom operators inside through their fake
 implementations) all go through them.
+
 Backward passes are the O(n) VJPs of :mod:`torch_cmtm.algorithms.derivatives`, in the tangent coordinates
 of DESIGN.md, then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
 Both support ``torch.func`` (``setup_context`` + ``generate_vmap_rule``) so ``jacrev``/``vmap`` work.
