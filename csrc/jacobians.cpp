@@ -202,12 +202,18 @@ void rnea_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T
     V *R = Col + 18 * nv, *p = R + 9 * nb, *Rr = p + 3 * nb, *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb,
       *vp = a + 6 * nb, *ap = vp + 6 * nb, *fj = ap + 6 * nb, *qv = fj + 6 * nb, *qdv = qv + nv, *qddv = qdv + nv,
       *bav = qddv + nv, *o = bav + 6, *w = o + no;
+    if constexpr (!lanes::is_pack<V>()) {  // one sample: write straight into its output rows
+      o = out + n0 * no;
+      w = wr + n0 * nw;
+    }
     bad |= lanes::load(q, nv, n0, nv, qv) | lanes::load(qd, nv, n0, nv, qdv) | lanes::load(qdd, nv, n0, nv, qddv);
     if (ba_stride) lanes::load(ba, ba_stride, n0, 6, bav); else sm::copy6(ba, bav);
     forward_sample(m, qv, qdv, qddv, bav, R, p, Rr, pr, v, a, vp, ap, static_cast<V*>(nullptr), fj);
     dynamics_jacobians_sample(m, vend.data(), R, p, v, vp, ap, fj, qdv, Mg, Dg, Row, Sw, Col, o, w);
-    lanes::store(o, no, out, no, n0);
-    lanes::store(w, nw, wr, nw, n0);
+    if constexpr (lanes::is_pack<V>()) {
+      lanes::store(o, no, out, no, n0);
+      lanes::store(w, nw, wr, nw, n0);
+    }
   };
   // A block's output (3 nv^2 values per lane) must stay in the core's L2 cache: for large trees (nv ~ 100)
   // the lanes would thrash it, and the scalar path is faster. The choice depends on the model only.
