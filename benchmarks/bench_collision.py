@@ -10,20 +10,15 @@ Run: python benchmarks/bench_collision.py   (about a minute)
 from __future__ import annotations
 
 import os
-import sys
 import warnings
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import torch
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(HERE))
-sys.path.insert(0, HERE)
-
-import torch_cmtm as tc  # noqa: E402
-from common import best_of, erd_path, to_pin  # noqa: E402
-from torch_cmtm.costs import Context, ObstacleDistance, SelfCollision  # noqa: E402
+import torch_cmtm as tc
+from common import best_of, erd_path, to_pin
+from torch_cmtm.costs import Context, ObstacleDistance, SelfCollision
 
 
 def talos(n: int = 3):

@@ -1,13 +1,17 @@
 """``torch.autograd.Function`` subclasses whose backward applies the analytic Jacobians (no graph through the recursions).
 
 Two Functions cover every public quantity:
+  - :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
+    anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
+    :class:`LinkKinematicsFn` is its fused form for link frames on the C++ path (forward kinematics);
+  - :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
 
-- :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
-  anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
-- :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
+These Functions are the one autograd path of the library: eager autograd, ``torch.func`` and
+``torch.compile`` (which traces them, and the C++ custom operators inside through their fake
+implementations) all go through them.
 
-Backward passes are the O(n) VJPs of :mod:`torch_cmtm.algorithms.derivatives`, in the local tangent
-coordinates of docs/conventions.md, then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
+Backward passes are the O(n) VJPs of :mod:`torch_cmtm.algorithms.derivatives`, in the tangent coordinates
+of the conventions page (docs/conventions.md), then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
 Both support ``torch.func`` (``setup_context`` + ``generate_vmap_rule``) so ``jacrev``/``vmap`` work.
 Double backward (Hessians) is not supported and raises.
 """
@@ -22,7 +26,7 @@ from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
 from .model import FREE, PLANAR, SPHERICAL, Model
 
-__all__ = ["KinematicsFn", "DynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
+__all__ = ["KinematicsFn", "LinkKinematicsFn", "DynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
 
 
 _MAPPED = (SPHERICAL, FREE, PLANAR)  # joints whose coordinates are not their local tangent
@@ -80,7 +84,7 @@ def _forward_impl():
 def _check_no_double_backward(*grads):
     """``create_graph=True`` runs backward with grad mode on: the result would miss the dependence of the
     saved forward states on the inputs, so refuse (torch.func transforms pass wrapped grads and are fine)."""
-    if not torch.is_grad_enabled() or in_functorch_transform():
+    if torch.compiler.is_compiling() or not torch.is_grad_enabled() or in_functorch_transform():
         return
     if any(t is not None and is_functorch_wrapped(t) for t in grads):
         return
@@ -121,6 +125,40 @@ class KinematicsFn(torch.autograd.Function):
         return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None
 
 
+class LinkKinematicsFn(torch.autograd.Function):
+    """(q, qd, qdd) -> link (R, p, v, a) with zero base acceleration, by the C++ kernels only: the forward is
+    the fused link kernel, the backward the link VJP kernel recomputing the forward pass per sample
+    (nothing but the inputs is saved). ``backend.link_kinematics`` takes it where the C++ path applies."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, qd, qdd, model):
+        """Link ``(R, p, v, a)`` in ``model.link_names`` order by the fused C++ link kernel."""
+        return _forward_impl()._cpp.link_kinematics(model, q, qd, qdd)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        """Save only the inputs: the backward recomputes the forward pass per sample."""
+        q, qd, qdd, model = inputs
+        ctx.model = model
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(q, qd, qdd)
+
+    @staticmethod
+    def backward(ctx, gR, gp, gv, ga):
+        """The VJP of the link states (the C++ ``link_vjp``), mapped to the coordinates passed."""
+        _check_no_double_backward(gR, gp, gv, ga)
+        q, qd, qdd = ctx.saved_tensors
+        m = ctx.model
+        L = len(m.link_names)
+        batch = q.shape[:-1]
+        z = lambda g, *inner: q.new_zeros(batch + inner) if g is None else g
+        gq, gqd, gqdd = _forward_impl()._cppd.link_vjp(m, q, qd, qdd, z(gR, L, 3, 3), z(gp, L, 3), z(gv, L, 6),
+                                                       z(ga, L, 6))
+        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None
+
+
 class DynamicsFn(torch.autograd.Function):
     """(q, qd, qdd) -> (tau, F_ex) with the base acceleration ``[-g; 0]`` (not differentiated).
 
@@ -153,12 +191,16 @@ class DynamicsFn(torch.autograd.Function):
         ctx.set_materialize_grads(False)  # the saved intermediates never get (zero-filled) grads
         ctx.mark_non_differentiable(*output[2:])
         ctx.recompute = len(output) == 2
+        ctx.which = which
         ctx.save_for_backward(q, qd, qdd, base_acc, *output[2:])
 
     @staticmethod
     def backward(ctx, g_tau, g_F, *unused):
         """The VJP of ``(tau, F_ex)`` (``dynamics_vjp``, or the recomputing C++ ``rnea_vjp``) in the coordinates passed."""
         _check_no_double_backward(g_tau, g_F)
+        # an output the caller did not ask for is empty; torch.compile may hand it a (zero) grad all the same
+        g_tau = None if ctx.which == "wrench" else g_tau
+        g_F = None if ctx.which == "tau" else g_F
         q, qd, qdd, base_acc, *saved = ctx.saved_tensors
         if g_tau is None and g_F is None:
             return None, None, None, None, None, None

@@ -36,7 +36,7 @@ from ._xml import Numbers, children, first, local_name, parse_root, read_source,
 
 __all__ = ["load_urdf", "rpy_to_matrix", "URDF_JOINT_TYPES"]
 
-# URDF joint types (urdfdom's) and the two ball-joint spellings some exporters write
+#: URDF joint types that load_urdf reads (urdfdom's, plus the two ball-joint spellings some exporters write).
 URDF_JOINT_TYPES = ("fixed", "revolute", "continuous", "prismatic", "planar", "floating", "spherical", "ball")
 _WHO = "load_urdf"
 _INERTIA = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
