@@ -88,10 +88,10 @@ def test_builds_agree():
 # ---- models -------------------------------------------------------------------------------------------
 
 def spherical_model(dtype=torch.float64):
-    """Floating base, spherical, revolute and prismatic joints, a fixed child (merged) and a branch."""
+    """Floating base, spherical, revolute, prismatic and planar joints, a fixed child (merged) and a branch."""
     b = tc.ModelBuilder(name="sph")
     rng = np.random.default_rng(3)
-    for i in range(7):
+    for i in range(8):
         A = rng.normal(size=(3, 3))
         b.add_link(f"l{i}", mass=1.0 + i, com=rng.normal(size=3) * 0.1, inertia=A @ A.T * 0.01 + np.eye(3) * 0.01)
     b.add_link("tip", mass=0.3, com=(0.0, 0.0, 0.05), inertia=np.eye(3) * 1e-3)
@@ -104,6 +104,7 @@ def spherical_model(dtype=torch.float64):
     b.add_joint("f5", "fixed", "l4", "tip", xyz=(0, 0, 0.1), rot=rot)
     b.add_joint("r5", "revolute", "l0", "l5", xyz=(0, 0.3, 0), axis=(1, 0, 0))
     b.add_joint("s6", "spherical", "l5", "l6", xyz=(0, 0.2, 0))
+    b.add_joint("pl7", "planar", "l6", "l7", xyz=(0.1, 0.1, 0), axis=(0.3, -0.2, 1.0), rot=rot)
     return b.build(floating_base=True, dtype=dtype)
 
 
