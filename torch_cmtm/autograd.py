@@ -19,7 +19,7 @@ from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
 from .model import FREE, SPHERICAL, Model
 
-__all__ = ["KinematicsFn", "DynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
+__all__ = ["KinematicsFn", "DynamicsFn", "RegressorFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
 
 
 def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -154,4 +154,40 @@ class DynamicsFn(torch.autograd.Function):
             else:
                 bs, fr = BodyStates(*saved[:8]), Forces(None, saved[8])
             gq, gqd, gqdd = impl.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None
+
+
+class RegressorFn(torch.autograd.Function):
+    """(q, qd, qdd) -> the joint-torque or external-wrench regressor (``kind`` "torque" / "wrench"), with the
+    base acceleration ``[-g; 0]`` (not differentiated).
+
+    The regressor is a closed-form function of the body states (R, p world; v, dv body frame; see
+    :mod:`torch_cmtm.algorithms.regressor`): the backward maps the cotangent of Y to cotangents of the body
+    states (:func:`~torch_cmtm.algorithms.regressor.regressor_vjp`) and then applies the kinematics VJP of
+    Eqs. (25-27), the same as :class:`KinematicsFn`'s (the base acceleration carries gravity into the
+    accelerations). On the C++ path the forward is the fused kernel and the backward recomputes the states.
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, qd, qdd, model, base_acc, kind):
+        return _forward_impl().regressor_values(model, q, qd, qdd, base_acc, kind)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        q, qd, qdd, model, base_acc, kind = inputs
+        ctx.model, ctx.kind = model, kind
+        ctx.save_for_backward(q, qd, qdd, base_acc)
+
+    @staticmethod
+    def backward(ctx, gY):
+        _check_no_double_backward(gY)
+        q, qd, qdd, base_acc = ctx.saved_tensors
+        m = ctx.model
+        impl = _forward_impl()
+        from .algorithms.regressor import regressor_vjp
+        bs = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=False)[0]
+        gR, gp, gv, ga = regressor_vjp(m, bs, gY, ctx.kind)
+        gq, gqd, gqdd = impl.fk_vjp(m, bs, qd, gR, gp, gv, ga)
         return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None

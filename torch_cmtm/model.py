@@ -216,6 +216,9 @@ class Model:
       parent (list[int]), jtype (list[int]), q_start / v_start / nqj (lists), R0 (nb,3,3), p0 (nb,3),
       axis (nb,3), M (nb,6,6): Eq. 16 inertia of each body in its frame (fixed children merged);
       link_names, link_body (list[int]), link_R (L,3,3), link_p (L,3): each link as a frame of a body;
+      body_names (list[str]): the link whose frame is each body's frame (its joint's child link; body 0:
+      the root link; on a path reversed by ``root_link`` the body frame is the reversed joint's frame,
+      offset from that link by its ``link_R``/``link_p``);
       joint_names (moving joints in q order), joint_types, nq, nv, gravity (3,), mimic (dict).
     """
 
@@ -292,8 +295,58 @@ class Model:
         self.link_R = t([f[2] for f in keep]).reshape(len(keep), 3, 3)
         self.link_p = t([f[3] for f in keep]).reshape(len(keep), 3)
         self.nb = nb
+        # the frame of body b is the frame of the first link attached to it: its joint's child link
+        self.body_names = [next(f[0] for f in frames if f[1] == b) for b in range(nb)]
         self._finish()
         return self
+
+    @classmethod
+    def _from_fields(cls, fields: dict) -> "Model":
+        """A model from its primary fields (what :meth:`_from_graph` sets before ``_finish``); the derived
+        index structures are rebuilt and no cache of another model is carried over."""
+        self = cls()
+        self.__dict__.update(fields)
+        self._finish()
+        return self
+
+    def _fields(self) -> dict:
+        """The primary fields: every public attribute and the joint-name index (no derived structure of
+        ``_finish`` is needed, none of the caches is kept)."""
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_") or k == "_joint_body"}
+
+    def _with_inertia(self, M: torch.Tensor) -> "Model":
+        """The same tree with body inertias ``M`` (nb, 6, 6) (no checks: see :meth:`with_inertial_parameters`)."""
+        fields = self._fields()
+        fields["M"] = M
+        return Model._from_fields(fields)
+
+    def with_inertial_parameters(self, phi) -> "Model":
+        """A new model with the standard inertial parameters ``phi`` (nb, 10) (this one is unchanged).
+
+        Row b holds body b's ``[m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` (Pinocchio's
+        ``Inertia.toDynamicParameters`` order): mass, first moment and the rotational inertia about the
+        body frame's origin, in the body frame (bodies are the fixed-joint-merged links; body b's frame is
+        the frame of link :attr:`body_names` ``[b]``). ``phi`` is cast to the model's dtype and device.
+
+        ``phi`` may require grad: every public function of the returned model then differentiates with
+        respect to it (tau, F_ex and the mass matrix exactly through the regressor, as they are linear in
+        ``phi``). Rebuild the model after each optimiser step (its inertias are computed from ``phi`` here).
+        Any finite ``phi`` is accepted; :func:`torch_cmtm.physical_consistency` says which bodies are not
+        physically consistent.
+
+        >>> import torch_cmtm as tc
+        >>> b = tc.ModelBuilder()
+        >>> _ = b.add_link("base").add_link("arm", mass=2.0, com=(0.0, 0.0, 0.1), inertia=[[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]])
+        >>> _ = b.add_joint("j", "revolute", "base", "arm", axis=(0, 1, 0))
+        >>> model = b.build()
+        >>> phi = tc.inertial_parameters(model)
+        >>> heavier = model.with_inertial_parameters(2 * phi)
+        >>> float(heavier.total_mass), float(model.total_mass)
+        (4.0, 2.0)
+        """
+        from .algorithms.regressor import inertia_from_parameters
+        from .identification.parameters import check_parameters
+        return self._with_inertia(inertia_from_parameters(check_parameters(self, phi, "with_inertial_parameters")))
 
     def _finish(self):
         """Derived index structures (pure Python, shared by every algorithm)."""

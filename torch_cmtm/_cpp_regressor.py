@@ -1,0 +1,44 @@
+"""Python wrappers of the C++ regressor kernels (csrc/regressor.cpp), the twins of
+:func:`torch_cmtm.algorithms.regressor.regressor_from_states` run from the inputs:
+
+- :func:`regressor` ``(model, q, qd, qdd, base_acc, kind) -> (..., nv or 6, nb, 10)``
+
+Registered as ``torch.ops.torch_cmtm.{joint_torque_regressor, external_wrench_regressor}`` when
+``torch_cmtm._C`` loads. Batch dimensions are flattened here and restored; CPU tensors only; not
+differentiable (the autograd Function :class:`torch_cmtm.autograd.RegressorFn` supplies the backward).
+"""
+from __future__ import annotations
+
+import torch
+
+from . import _cpp
+from . import _cpp_derivatives as _cppd
+from .model import Model
+
+__all__ = ["available", "regressor"]
+
+_OPS = {"torque": "joint_torque_regressor", "wrench": "external_wrench_regressor"}
+
+
+def available() -> bool:
+    """Whether the regressor kernels are registered (extension built with csrc/regressor.cpp, not disabled
+    by ``TORCH_CMTM_FORCE_TORCH``)."""
+    if not _cpp.available():
+        return False
+    ns = torch.ops.torch_cmtm
+    return all(hasattr(ns, name) for name in _OPS.values())
+
+
+def regressor(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
+              kind: str) -> torch.Tensor:
+    """The joint-torque (``kind="torque"``, (..., nv, nb, 10)) or external-wrench (``"wrench"``,
+    (..., 6, nb, 10)) regressor of the states, with the base acceleration ``base_acc`` (``[-g; 0]``)."""
+    if kind not in _OPS:
+        raise ValueError(f"torch_cmtm regressor: kind must be 'torque' or 'wrench', got {kind!r}")
+    if not available():
+        raise RuntimeError("torch_cmtm: the C++ regressor kernels are not available "
+                           f"(extension load error: {_cpp.load_error()}); use torch_cmtm.algorithms.regressor")
+    batch, _, args = _cppd._state_args(f"torch_cmtm {_OPS[kind]}", model, q, qd, qdd, base_acc)
+    Y = getattr(torch.ops.torch_cmtm, _OPS[kind])(*args)
+    rows = model.nv if kind == "torque" else 6
+    return Y.reshape(batch + (rows, model.nb, 10))
