@@ -183,6 +183,7 @@ def dynamics_vjp(m, bs, fr, qd, g_tau, g_F):
     return der.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
 
 
+@_inertia_free
 def fk_vjp(m, bs, qd, gR, gp, gv, ga):
     if _cpp_der_ok(qd, bs.v, gR, gp, gv, ga):
         return _cppd.fk_vjp(m, bs, qd, gR, gp, gv, ga)
@@ -195,6 +196,7 @@ def dynamics_jacobians(m, bs, fr, qd):
     return der.dynamics_jacobians(m, bs, fr, qd)
 
 
+@_inertia_free
 def state_jacobians(m, bs, qd):
     if _cpp_der_ok(qd, bs.v):
         return _cppd.state_jacobians(m, bs, qd)

@@ -8,6 +8,7 @@ import torch
 
 from . import backend
 from .algorithms import derivatives as der
+from .algorithms import dynamics as dyn
 from .algorithms.dynamics import zmp_from_wrench, external_wrench_from
 from .autograd import coordinate_jacobian
 from .model import Model
@@ -42,6 +43,13 @@ def _dyn_jacobians(model, fn, q, qd, qdd, gravity):
     """(model, q, dtau, dF) and a thunk giving F_ex: fused in C++ when it applies."""
     m, q, qd, qdd = check_state(model, fn, q, qd, qdd)
     ba = gravity_acc(m, gravity, q)
+    if backend.inertia_requires_grad(m):
+        # inertias that require grad (model.with_inertial_parameters): the Jacobians are linear in them, and
+        # the torch reference composes on them by autograd (the states carry no graph)
+        bs, _ = backend.forward_states(m, q, qd, qdd, ba, with_forces=False)
+        fr = dyn.body_forces(m, bs)
+        dtau, dF = der.dynamics_jacobians(m, bs, fr, qd)
+        return m, q, dtau, dF, lambda: external_wrench_from(m, bs, fr.fj)
     with torch.no_grad():
         if backend.fused_dynamics_ok(q, qd, qdd):
             dtau, dF = backend._cppd.rnea_jacobians(m, q, qd, qdd, ba)
@@ -107,9 +115,11 @@ def center_of_mass_jacobians(model: Model, q, qd=None, qdd=None, tangent: bool =
     m, q, qd, qdd, bs, _ = _states(model, "center_of_mass_jacobians", q, qd, qdd, lambda m, q: backend._zero_acc(q), False)
     with torch.no_grad():
         J = backend.state_jacobians(m, bs, qd)  # (..., nb, 3, 18, nv)
+    # closed form in the inertias: differentiable w.r.t. them when they require grad
+    with torch.set_grad_enabled(backend.inertia_requires_grad(m)):
         mb = m.M[:, 0, 0]
         mtot = mb.sum()
-        if float(mtot) <= 0:
+        if float(mtot.detach()) <= 0:
             raise ValueError(f"center_of_mass_jacobians: model {m.name!r} has no mass")
         mc = torch.stack((-m.M[:, 4, 2], m.M[:, 3, 2], -m.M[:, 3, 1]), -1)
         v, w, dv, dw = bs.v[..., :3], bs.v[..., 3:], bs.a[..., :3], bs.a[..., 3:]

@@ -74,7 +74,7 @@ def com_from_states(model: Model, bs: BodyStates, with_vel: bool, with_acc: bool
     """Centre of mass in the world and its first two time derivatives."""
     m = model.M[:, 0, 0]
     mtot = m.sum()
-    if float(mtot) <= 0:
+    if float(mtot.detach()) <= 0:
         raise ValueError(f"center_of_mass: model {model.name!r} has no mass")
     mc = torch.stack((-model.M[:, 4, 2], model.M[:, 3, 2], -model.M[:, 3, 1]), -1)  # m c from m [c x]
     Rmc = (bs.R @ mc[..., None])[..., 0]

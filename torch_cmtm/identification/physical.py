@@ -60,14 +60,19 @@ def log_cholesky_from_parameters(phi: torch.Tensor) -> torch.Tensor:
 
 
 def _nearest_consistent(phi: torch.Tensor, rel: float = 1e-6) -> torch.Tensor:
-    """Parameters whose pseudo-inertias are those of ``phi`` with eigenvalues raised to at least ``rel`` times
-    a body scale (the model's largest mass and length scale for massless or degenerate bodies)."""
+    """``phi`` with every body that is not strictly consistent (pseudo-inertia not positive definite to
+    ``1e-12`` of its scale: massless links, CAD inertias violating the triangle inequality) replaced by the
+    pseudo-inertia with eigenvalues raised to at least ``rel`` times its scale (the model's largest for a
+    massless body); consistent bodies are kept as they are."""
     J = pseudo_inertia(phi.to(torch.float64))
     J = 0.5 * (J + J.transpose(-1, -2))
     lam, V = torch.linalg.eigh(J)
-    floor = rel * lam.abs().amax(-1, keepdim=True).clamp_min(rel * float(lam.abs().max().clamp_min(1e-12)))
-    J = V @ torch.diag_embed(torch.maximum(lam, floor)) @ V.transpose(-1, -2)
-    return parameters_from_pseudo_inertia(J).to(phi.dtype)
+    body = lam.abs().amax(-1, keepdim=True)
+    scale = torch.where(body > 0, body, torch.full_like(body, float(lam.abs().max().clamp_min(1e-12))))
+    ok = lam[..., :1] > 1e-12 * scale
+    fixed = V @ torch.diag_embed(torch.maximum(lam, rel * scale)) @ V.transpose(-1, -2)
+    out = torch.where(ok, phi.to(torch.float64), parameters_from_pseudo_inertia(fixed))
+    return out.to(phi.dtype)
 
 
 class LogCholeskyParameters(nn.Module):
@@ -132,8 +137,10 @@ class FitInfo:
         parameterization: the :class:`LogCholeskyParameters` module (its ``theta`` after the fit).
         rms: (rows,) root-mean-square residual of every channel (torque rows, then wrench rows).
         data_loss: the final weighted mean squared residual; prior_loss: the prior term (weighted).
-        history: the total loss after every optimiser step; n_steps: their number; converged: whether the
-            relative decrease fell below ``tol``.
+        history: F after every step at the final prior weight; n_steps: the number of steps in all;
+            converged: whether the stopping test at the final weight was met.
+        noise_variance: the residual variance ``s^2`` of the unconstrained least-squares fit, which scales
+            the data term.
     """
     phi: torch.Tensor
     parameterization: LogCholeskyParameters
@@ -143,44 +150,48 @@ class FitInfo:
     history: List[float] = field(default_factory=list)
     n_steps: int = 0
     converged: bool = False
+    noise_variance: float = float("nan")
 
 
 def fit_inertial_parameters(model: Model, q, qd, qdd, tau=None, wrench=None, weights=None,
-                            prior: Union[None, Model, torch.Tensor] = None, prior_weight: float = 1e-9,
+                            prior: Union[None, Model, torch.Tensor] = None, prior_weight: float = 1.0,
                             init: Union[None, Model, torch.Tensor] = None, fixed=None, gravity=None,
-                            optimizer: str = "newton", max_steps: int = 100, tol: float = 1e-15,
+                            optimizer: str = "newton", max_steps: int = 200, tol: float = 1e-10,
                             return_info: bool = False):
     """A physically consistent model fitted to measured torques and/or wrenches.
 
-    Minimises, over the log-Cholesky coordinates theta of every body (:class:`LogCholeskyParameters`: every
-    iterate is consistent, i.e. positive mass, positive definite inertia satisfying the triangle inequalities),
+    Minimises, over physically consistent parameters (positive mass, positive definite inertia satisfying
+    the triangle inequalities, for every body),
 
-        F = sum D r^2 / sum D y^2  +  prior_weight * sum_b d(J_b, J_b^prior)
+        F(phi) = sum D r^2 / s^2  +  prior_weight * sum_b d(J_b, J_b^prior)
 
     with ``r = y - Y phi`` the residual of the measurements ``y`` (``tau`` (..., nv) and/or ``wrench`` (..., 6)
     at the states (..., n), one sample per leading index), ``D`` the ``weights`` (broadcastable to (..., rows)),
+    ``s^2`` the residual variance of the unconstrained least-squares fit (so the data term counts
+    measurements: about one per row at the optimum; floored at 1e-10 of the mean ``D y^2`` for exact data),
     and ``d`` the :func:`entropic_divergence` between pseudo-inertias, a unit-free pull towards the ``prior``
-    (a model or (nb, 10) parameters; default: ``model``'s own, the CAD values). The prior fixes the
-    combinations the data cannot identify (a fixed base's body 0 under torque data, every direction outside
-    the base parameters); its weight is relative to the normalised data term (whose minimum is about
-    noise^2 / signal^2), so the small default leaves the identifiable directions to the data.
+    (a model or (nb, 10) parameters; default: ``model``'s own, the CAD values). ``prior_weight`` is thus in
+    units of measurements: the default 1 makes the prior of each body worth about one measurement row. The
+    prior fixes what the data cannot identify (a fixed base's body 0 under torque data, every direction
+    outside the base parameters) and hardly moves the rest.
 
-    ``F`` is convex in the standard parameters phi (quadratic data term; the divergence is convex in J,
-    which is linear in phi, and its ``-log det J`` is a barrier on consistency), so ``optimizer="newton"``
-    (default) minimises it by damped Newton steps in phi with a backtracking line search that keeps every
-    body consistent: a handful of steps to the global minimum, however ill-conditioned the regressor; the
-    result is then held by the log-Cholesky module (``FitInfo.parameterization``), ready for further
-    training. ``optimizer="lbfgs"`` runs ``torch.optim.LBFGS`` (strong Wolfe) on the log-Cholesky theta
-    directly, unconstrained: far slower here (the directions only the prior fixes are nearly flat in
-    theta), there as the route for pipelines that add their own terms. The regressor is evaluated once
-    (normal equations). Newton needs ``prior_weight > 0`` (the barrier).
+    ``F`` is convex in phi (quadratic data term; ``d`` is convex in J, which is linear in phi, and its
+    ``-log det J`` is a barrier on consistency). ``optimizer="newton"`` (default) minimises it by damped
+    Newton steps in phi with a backtracking line search that keeps every body strictly consistent, following
+    the barrier path (``prior_weight`` times 1e6, 1e5, ... 1, a few warm-started steps each) so that
+    optima near the consistency boundary are reached in a few dozen steps however ill-conditioned the
+    regressor; the result is held by the log-Cholesky module (``FitInfo.parameterization``, Rucker and
+    Wensing 2022), ready for further training. ``optimizer="lbfgs"`` runs ``torch.optim.LBFGS`` (strong
+    Wolfe) on the log-Cholesky coordinates directly, unconstrained and consistent at every iterate: far
+    slower here (the directions only the prior fixes are nearly flat in those coordinates), there as the
+    route for pipelines that add their own terms. The regressor is evaluated once (normal equations).
 
     Args:
         init: starting parameters (default: the prior's), made consistent if they are not.
         fixed: optional (nb,) bool or a list of body names: bodies kept at ``init``.
-        max_steps: Newton steps (L-BFGS: steps of 100 iterations); tol: stop when the Newton decrement
-            (L-BFGS: the relative decrease of F over a step) falls below ``tol``.
-        optimizer: ``"newton"`` or ``"lbfgs"`` (see above).
+        optimizer: ``"newton"`` (needs ``prior_weight > 0``, the barrier) or ``"lbfgs"``.
+        max_steps: Newton steps in all (L-BFGS: steps of 100 iterations); tol: stop when the Newton decrement
+            at the final weight (L-BFGS: the relative decrease of F over a step) falls below ``tol``.
         return_info: also return a :class:`FitInfo`.
 
     Returns:
@@ -216,21 +227,26 @@ def fit_inertial_parameters(model: Model, q, qd, qdd, tau=None, wrench=None, wei
     nrow, ncol = y.shape[-1], model.nb * 10
     A = (Y * w.sqrt()[..., None, None]).reshape(-1, ncol)
     b = (y * w.sqrt()).reshape(-1)
-    scale = float(b.square().sum().clamp_min(1e-300))
-    G, g, c = A.T @ A / scale, A.T @ b / scale, float(b.square().sum()) / scale
+    n = int((w.reshape(-1) > 0).sum())
+    # residual variance of the unconstrained least squares (rank-revealing, columns normalised)
+    cn = A.norm(dim=0).clamp_min(1e-300)
+    ls = torch.linalg.lstsq(A / cn, b[:, None], rcond=1e-10, driver="gelsd")
+    s2_ls = float((b - (A / cn) @ ls.solution[:, 0]).square().sum()) / max(n - int(ls.rank), 1)
+    s2 = max(s2_ls, 1e-10 * float(b.square().sum()) / max(n, 1), 1e-300)
+    G, g, c = A.T @ A / s2, A.T @ b / s2, float(b.square().sum()) / s2
     del A
     module = LogCholeskyParameters(phi_init, fixed=fixed_mask)
     J0 = pseudo_inertia(_nearest_consistent(phi_prior))
-    pw = float(prior_weight)
 
-    def objective(phi):
+    def objective(phi, pw=float(prior_weight)):
         f = phi.reshape(-1)
         data = f @ (G @ f) - 2 * (g @ f) + c
         pri = pw * entropic_divergence(pseudo_inertia(phi), J0).sum() if pw > 0 else data.new_zeros(())
         return data, pri
 
     if optimizer == "newton":
-        history, steps, converged = _newton(module, G, g, J0, pw, fixed_mask, objective, max_steps, tol)
+        history, steps, converged = _newton(module, G, g, J0, float(prior_weight), fixed_mask, objective, max_steps,
+                                            tol)
     else:
         history, steps, converged = _lbfgs(module, objective, max_steps, tol)
     with torch.no_grad():
@@ -242,7 +258,7 @@ def fit_inertial_parameters(model: Model, q, qd, qdd, tau=None, wrench=None, wei
     if not return_info:
         return fitted
     return fitted, FitInfo(phi=phi, parameterization=module, rms=rms, data_loss=float(d), prior_loss=float(p),
-                           history=history, n_steps=steps, converged=converged)
+                           history=history, n_steps=steps, converged=converged, noise_variance=s2_ls)
 
 
 def _fixed_mask(model: Model, fixed, who: str) -> torch.Tensor:
@@ -290,50 +306,54 @@ def _pseudo_inertia_basis(dtype) -> torch.Tensor:
     return pseudo_inertia(torch.eye(10, dtype=dtype))
 
 
-def _newton(module, G, g, J0, pw, fixed, objective, max_steps, tol):
-    """Damped Newton on the convex F in phi: gradient ``2 (G phi - g) + w E^T (J0^-1 - J^-1)``, Hessian
-    ``2 G + w [tr(J^-1 E_k J^-1 E_l)]`` per body (``J = sum_k phi_k E_k``); Armijo backtracking that also
-    keeps every pseudo-inertia positive definite (the barrier's domain). Stops when the Newton decrement
-    ``-grad . dphi`` is below ``tol``; the result is loaded into ``module`` (its log-Cholesky theta)."""
+def _newton(module, G, g, J0, pw, fixed, objective, max_steps, tol, path=(1e6, 1e5, 1e4, 1e3, 1e2, 1e1, 1.0)):
+    """Damped Newton on the convex F in phi along the barrier path ``pw * path``: gradient
+    ``2 (G phi - g) + w E^T (J0^-1 - J^-1)``, Hessian ``2 G + w [tr(J^-1 E_k J^-1 E_l)]`` per body
+    (``J = sum_k phi_k E_k``); Armijo backtracking that keeps every pseudo-inertia positive definite. Each
+    weight but the last stops at a decrement of 1e-6 relative to F; the last at ``tol`` (relative). The
+    result is loaded into ``module`` (its log-Cholesky theta)."""
     free = (~fixed).repeat_interleave(10)
     E = _pseudo_inertia_basis(G.dtype)
     J0inv = torch.linalg.inv(J0)
-
-    def F(phi):
-        return float(sum(objective(phi)))
 
     def consistent(phi):
         return bool((torch.linalg.cholesky_ex(pseudo_inertia(phi))[1] == 0).all())
 
     phi = module().detach().clone()
-    f = F(phi)
-    history, steps, converged = [], max_steps, False
+    history, steps, converged = [], 0, False
     with torch.no_grad():
-        for step in range(1, max_steps + 1):
-            Jinv = torch.linalg.inv(pseudo_inertia(phi))
-            grad = 2 * (G @ phi.reshape(-1) - g) + pw * torch.einsum("kij,bij->bk", E, J0inv - Jinv).reshape(-1)
-            JE = Jinv[:, None] @ E  # (nb, 10, 4, 4)
-            H = 2 * G + pw * torch.block_diag(*torch.einsum("bkij,blji->bkl", JE, JE))
-            Hf = H[free][:, free]
-            dphi = torch.zeros_like(grad)
-            dphi[free] = -torch.linalg.solve(0.5 * (Hf + Hf.T), grad[free])
-            decrement = float(-(grad @ dphi))
-            if not decrement > tol:
-                steps, converged = step, True
-                break
-            dphi = dphi.reshape(phi.shape)
-            t, ft = 1.0, math.inf
-            while t > 1e-12:
-                trial = phi + t * dphi
-                if consistent(trial):
-                    ft = F(trial)
-                    if ft <= f - 0.25 * t * decrement:
-                        break
-                t *= 0.5
-            if not ft < f:
-                steps, converged = step, True  # no decrease left: the minimum to rounding
-                break
-            phi, f = trial, ft
-            history.append(f)
+        for k, factor in enumerate(path):
+            w = pw * factor
+            last = k == len(path) - 1
+            F = lambda p: float(sum(objective(p, w)))
+            f = F(phi)
+            while steps < max_steps:
+                steps += 1
+                Jinv = torch.linalg.inv(pseudo_inertia(phi))
+                grad = 2 * (G @ phi.reshape(-1) - g) + w * torch.einsum("kij,bij->bk", E, J0inv - Jinv).reshape(-1)
+                JE = Jinv[:, None] @ E  # (nb, 10, 4, 4)
+                H = 2 * G + w * torch.block_diag(*torch.einsum("bkij,blji->bkl", JE, JE))
+                Hf = H[free][:, free]
+                dphi = torch.zeros_like(grad)
+                dphi[free] = -torch.linalg.solve(0.5 * (Hf + Hf.T), grad[free])
+                decrement = float(-(grad @ dphi))
+                if not decrement > (tol if last else 1e-6) * max(abs(f), 1.0):
+                    converged = last
+                    break
+                dphi = dphi.reshape(phi.shape)
+                t, ft = 1.0, math.inf
+                while t > 1e-12:
+                    trial = phi + t * dphi
+                    if consistent(trial):
+                        ft = F(trial)
+                        if ft <= f - 0.25 * t * decrement:
+                            break
+                    t *= 0.5
+                if not ft < f:  # no decrease left: this weight's minimum to rounding
+                    converged = last
+                    break
+                phi, f = trial, ft
+                if last:
+                    history.append(f)
     module.theta.data.copy_(log_cholesky_from_parameters(phi))
     return history, steps, converged
