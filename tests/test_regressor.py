@@ -153,20 +153,30 @@ def test_regressor_gradcheck(name, kind):
 
 @pytest.mark.parametrize("name", ["talos", "tree2", "spherical_arm"])
 @pytest.mark.parametrize("kind", ["torque", "wrench"])
-def test_regressor_backward_equals_twin(name, kind):
-    """The analytic backward (closed form + kinematics VJP) equals autograd through the recursion."""
+@pytest.mark.parametrize("backend", ["auto", "torch"])
+def test_regressor_backward_equals_twin(name, kind, backend):
+    """The analytic backward (closed form + kinematics VJP; C++ kernel or torch reference) equals autograd
+    through the recursion."""
     m = MODELS[name]
     q, qd, qdd = _states(m, 3, seed=18)
     fn = tc.joint_torque_regressor if kind == "torque" else tc.external_wrench_regressor
     G = torch.randn(fn(m, q, qd, qdd).shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     grads = {}
-    for mode in ("analytic", "autograd"):
-        x = [t.clone().requires_grad_() for t in (q, qd, qdd)]
-        with tc.gradient_mode(mode):
-            (fn(m, *x) * G).sum().backward()
-        grads[mode] = [t.grad for t in x]
-    for a, b in zip(grads["analytic"], grads["autograd"]):
+    old = tc.get_backend()
+    tc.set_backend(backend)
+    try:
+        for mode in ("analytic", "autograd"):
+            x = [t.clone().requires_grad_() for t in (q, qd, qdd)]
+            with tc.gradient_mode(mode):
+                (fn(m, *x) * G).sum().backward()
+            grads[mode] = [t.grad for t in x]
+        x32 = [t.float().requires_grad_() for t in (q, qd, qdd)]
+        (fn(m, *x32) * G.float()).sum().backward()
+    finally:
+        tc.set_backend(old)
+    for a, b, c in zip(grads["analytic"], grads["autograd"], x32):
         assert rel_err(a, b) < 1e-12
+        assert rel_err(c.grad, b) < 1e-4
 
 
 def test_regressor_vjp_equals_autograd_of_closed_form():

@@ -2,8 +2,10 @@
 :func:`torch_cmtm.algorithms.regressor.regressor_from_states` run from the inputs:
 
 - :func:`regressor` ``(model, q, qd, qdd, base_acc, kind) -> (..., nv or 6, nb, 10)``
+- :func:`regressor_vjp` ``(model, q, qd, qdd, base_acc, G, kind) -> (g_dq, g_qd, g_qdd)``, each (..., nv): the
+  backward of :func:`regressor` (``regressor.regressor_vjp`` and the kinematics VJP), dq the local tangent
 
-Registered as ``torch.ops.torch_cmtm.{joint_torque_regressor, external_wrench_regressor}`` when
+Registered as ``torch.ops.torch_cmtm.{joint_torque_regressor, external_wrench_regressor, regressor_vjp}`` when
 ``torch_cmtm._C`` loads. Batch dimensions are flattened here and restored; CPU tensors only; not
 differentiable (the autograd Function :class:`torch_cmtm.autograd.RegressorFn` supplies the backward).
 """
@@ -15,7 +17,7 @@ from . import _cpp
 from . import _cpp_derivatives as _cppd
 from .model import Model
 
-__all__ = ["available", "regressor"]
+__all__ = ["available", "regressor", "regressor_vjp"]
 
 _OPS = {"torque": "joint_torque_regressor", "wrench": "external_wrench_regressor"}
 
@@ -26,7 +28,7 @@ def available() -> bool:
     if not _cpp.available():
         return False
     ns = torch.ops.torch_cmtm
-    return all(hasattr(ns, name) for name in _OPS.values())
+    return all(hasattr(ns, name) for name in list(_OPS.values()) + ["regressor_vjp"])
 
 
 def regressor(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
@@ -42,3 +44,20 @@ def regressor(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
     Y = getattr(torch.ops.torch_cmtm, _OPS[kind])(*args)
     rows = model.nv if kind == "torque" else 6
     return Y.reshape(batch + (rows, model.nb, 10))
+
+
+def regressor_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
+                  G: torch.Tensor, kind: str):
+    """Cotangents ``(g_dq, g_qd, g_qdd)`` (..., nv) of the states from a cotangent ``G`` (..., rows, nb, 10)
+    of :func:`regressor` (``g_dq`` w.r.t. the local tangent; each sample's forward pass is recomputed)."""
+    if kind not in _OPS:
+        raise ValueError(f"torch_cmtm regressor_vjp: kind must be 'torque' or 'wrench', got {kind!r}")
+    if not available():
+        raise RuntimeError("torch_cmtm: the C++ regressor kernels are not available "
+                           f"(extension load error: {_cpp.load_error()})")
+    fn = "torch_cmtm regressor_vjp"
+    batch, F, args = _cppd._state_args(fn, model, q, qd, qdd, base_acc)
+    rows = model.nv if kind == "torque" else 6
+    Gf = F("G", G, (rows, model.nb, 10)).reshape(-1, rows, model.nb * 10)
+    out = torch.ops.torch_cmtm.regressor_vjp(*args, Gf, kind == "wrench")
+    return tuple(o.reshape(batch + (model.nv,)) for o in out)

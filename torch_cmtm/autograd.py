@@ -165,7 +165,8 @@ class RegressorFn(torch.autograd.Function):
     :mod:`torch_cmtm.algorithms.regressor`): the backward maps the cotangent of Y to cotangents of the body
     states (:func:`~torch_cmtm.algorithms.regressor.regressor_vjp`) and then applies the kinematics VJP of
     Eqs. (25-27), the same as :class:`KinematicsFn`'s (the base acceleration carries gravity into the
-    accelerations). On the C++ path the forward is the fused kernel and the backward recomputes the states.
+    accelerations). On the C++ path the forward and the backward are the kernels of csrc/regressor.cpp (the
+    backward recomputes the states); elsewhere the torch reference.
     """
 
     generate_vmap_rule = True
@@ -186,8 +187,11 @@ class RegressorFn(torch.autograd.Function):
         q, qd, qdd, base_acc = ctx.saved_tensors
         m = ctx.model
         impl = _forward_impl()
-        from .algorithms.regressor import regressor_vjp
-        bs = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=False)[0]
-        gR, gp, gv, ga = regressor_vjp(m, bs, gY, ctx.kind)
-        gq, gqd, gqdd = impl.fk_vjp(m, bs, qd, gR, gp, gv, ga)
+        if impl.regressor_vjp_ok(q, qd, qdd, gY):
+            gq, gqd, gqdd = impl._cppr.regressor_vjp(m, q, qd, qdd, base_acc, gY, ctx.kind)
+        else:
+            from .algorithms.regressor import regressor_vjp
+            bs = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=False)[0]
+            gR, gp, gv, ga = regressor_vjp(m, bs, gY, ctx.kind)
+            gq, gqd, gqdd = impl.fk_vjp(m, bs, qd, gR, gp, gv, ga)
         return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None

@@ -282,6 +282,11 @@ def regressor_values(m, q, qd, qdd, base_acc, kind):
         return reg.regressor_from_states(m, body_states(m, q, qd, qdd, base_acc), kind)
 
 
+def regressor_vjp_ok(*ts) -> bool:
+    """The C++ regressor backward applies (CPU, no torch.func transform, kernels built)."""
+    return _cpp_der_ok(*ts) and uses_cpp(ts[0]) and _cppr.available()
+
+
 @_inertia_free
 def regressor(m, q, qd, qdd, base_acc, kind):
     """The regressor of ``kind``, differentiable w.r.t. (q, qd, qdd) in the active gradient mode."""

@@ -188,6 +188,25 @@ def identify_base_parameters(model: Model, q, qd, qdd, tau=None, wrench=None, we
                                 base=base, kind=kind)
 
 
+class _Gram(torch.autograd.Function):
+    """``A^T A`` with the backward ``A (g + g^T)``: one product with the tall A instead of autograd's two."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(A):
+        return A.mT @ A
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(inputs[0])
+
+    @staticmethod
+    def backward(ctx, g):
+        (A,) = ctx.saved_tensors
+        return A @ (g + g.mT)
+
+
 def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BaseParameters] = None,
                                kind: str = "torque", scaling: Union[str, torch.Tensor] = "unit",
                                smooth: bool = False, temperature: float = 0.05, gravity=None) -> torch.Tensor:
@@ -208,9 +227,15 @@ def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BasePara
     singular values at ``temperature`` t: ``t logsumexp(log s / t) + t logsumexp(-log s / t)``, between
     ``log(s_max / s_min)`` and that plus ``2 t log n_base``.
 
+    The singular values are computed as the square roots of the eigenvalues of the column-scaled Gram matrix
+    ``W^T W`` (n_base x n_base: one pass over the tall W), or by ``torch.linalg.svdvals`` of W itself when
+    that matrix is too ill-conditioned for them (kappa above about 7e4 in float64, always in float32), so the
+    value is accurate either way.
+
     Differentiable w.r.t. ``q``, ``qd``, ``qdd`` (and so trajectory parameters): the regressor's derivatives
     come from the link-state Jacobians (Eq. 27) through :class:`torch_cmtm.autograd.RegressorFn`, the
-    singular values' from ``torch.linalg.svdvals`` (numerically stable even for repeated singular values).
+    eigenvalues' (or singular values') from ``torch.linalg.eigvalsh`` (``svdvals``), whose backward is
+    numerically stable even for repeated values.
     ``s_max / s_min`` itself is not differentiable where the largest or smallest singular value is repeated
     (the gradient is then one of its one-sided values); the smooth variant is differentiable everywhere.
     """
@@ -224,18 +249,28 @@ def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BasePara
     if A.shape[-2] < base.n_base:
         raise ValueError(f"{who}: {A.shape[-2]} rows (T = {q.shape[-2]} samples) cannot excite {base.n_base} base "
                          "parameters: give more samples")
+    # the squared singular values are the eigenvalues of the n_base x n_base Gram matrix, column-scaled there:
+    # one pass over the tall matrix (and one in the backward); exact SVD of W itself when the Gram matrix is
+    # too ill-conditioned for its eigenvalues to carry the small singular values
+    Gm = _Gram.apply(A)
     if isinstance(scaling, str):
         if scaling == "unit":
-            A = A / A.norm(dim=-2, keepdim=True).clamp_min(torch.finfo(A.dtype).tiny)
-        elif scaling != "none":
+            c = Gm.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(A.dtype).tiny).rsqrt()
+        elif scaling == "none":
+            c = None
+        else:
             raise ValueError(f"{who}: scaling must be 'unit', 'none' or a (n_base,) tensor, got {scaling!r}")
     else:
         c = torch.as_tensor(scaling, dtype=A.dtype, device=A.device)
         if c.shape != (base.n_base,):
             raise ValueError(f"{who}: a scaling tensor must have shape (n_base,) = ({base.n_base},), got {tuple(c.shape)}")
-        A = A * c
-    # the singular values of A are those of its triangular factor: QR first (cheaper on tall matrices)
-    s = torch.linalg.svdvals(torch.linalg.qr(A, mode="reduced").R)
+    if c is not None:
+        Gm = Gm * c[..., :, None] * c[..., None, :]
+    lam = torch.linalg.eigvalsh(Gm).flip(-1)  # descending
+    if bool((lam[..., -1] <= 1e6 * torch.finfo(A.dtype).eps * lam[..., 0]).any()):
+        s = torch.linalg.svdvals(A if c is None else A * c[..., None, :])
+    else:
+        s = lam.sqrt()
     if not smooth:
         return s[..., 0] / s[..., -1]
     if not temperature > 0:
