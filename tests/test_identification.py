@@ -387,6 +387,11 @@ def test_fit_prior_and_fixed_bodies_and_lbfgs():
     fl, info = tc.fit_inertial_parameters(m, q, qd, qdd, tau=tau, optimizer="lbfgs", init=phi_true, max_steps=3,
                                           return_info=True)
     assert tc.physical_consistency(fl).problems == [] and float(info.rms.max()) < 1e-3
+    bad = tc.inertial_parameters(m).clone()
+    bad[3, 0] = 0.0  # a massless link in the prior: warned about, by name, and fitted all the same
+    with pytest.warns(UserWarning, match="prior is not physically consistent.*panda_link3: mass 0"):
+        fitted = tc.fit_inertial_parameters(m, q, qd, qdd, tau=tau, prior=bad)
+    assert tc.physical_consistency(fitted).problems == []
     with pytest.raises(ValueError, match="prior_weight > 0"):
         tc.fit_inertial_parameters(m, q, qd, qdd, tau=tau, prior_weight=0.0)
     with pytest.raises(ValueError, match="unknown body 'hand'"):

@@ -173,16 +173,19 @@ class RegressorFn(torch.autograd.Function):
 
     @staticmethod
     def forward(q, qd, qdd, model, base_acc, kind):
+        """The regressor (..., rows, nb, 10) of the states (no graph)."""
         return _forward_impl().regressor_values(model, q, qd, qdd, base_acc, kind)
 
     @staticmethod
     def setup_context(ctx, inputs, output):
+        """Saves the inputs only (the backward recomputes the states)."""
         q, qd, qdd, model, base_acc, kind = inputs
         ctx.model, ctx.kind = model, kind
         ctx.save_for_backward(q, qd, qdd, base_acc)
 
     @staticmethod
     def backward(ctx, gY):
+        """Cotangents of (q, qd, qdd) from the cotangent of the regressor."""
         _check_no_double_backward(gY)
         q, qd, qdd, base_acc = ctx.saved_tensors
         m = ctx.model

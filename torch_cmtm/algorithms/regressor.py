@@ -7,7 +7,7 @@ Each body's inertia ``M_b`` of Eq. (16) is linear in its ten standard parameters
 
 with ``h = m c`` the first moment and ``I`` the rotational inertia about the body frame's origin, both in
 the body frame: ``M_b = [[m E, -[h x]], [[h x], I]]``. The body's inertial force of Eq. (18),
-``f_b = M_b dv_b - [v_b .]^T M_b v_b``, is then ``f_b = Yb(v_b, dv_b) phi_b`` with the 6 x 10 matrix
+``f_b = M_b dv_b - [v_b .]^T M_b v_b``, is then ``f_b = Yb(v_b, dv_b) phi_b`` with the 6 x 10 matrix::
 
     Yb = [[ a',  [dw x] + [w x]^2,  0                  ],
           [ 0,  -[a' x],            L(dw) + [w x] L(w) ]],    a' = dv_lin + w x v_lin,

@@ -7,7 +7,7 @@ numerical method: QR with column pivoting of ``Y`` stacked over random states,
 ``Y P = Q [R_1 R_2]`` with ``R_1`` (n_base x n_base) upper triangular, the numerical rank ``n_base`` the
 number of ``|R_ii|`` above ``tol |R_11|`` (columns scaled to unit norm first, so that the tolerance does
 not depend on units). The pivoted columns ``P_1`` are the *independent* parameters; every other column is a
-fixed linear combination of them, ``Y_2 = Y_1 X`` with ``X = R_1^-1 R_2`` (rescaled), so for every state
+fixed linear combination of them, ``Y_2 = Y_1 X`` with ``X = R_1^-1 R_2`` (rescaled), so for every state::
 
     Y phi = Y_1 beta,    beta = K phi,    K[:, P_1] = E,  K[:, P_2] = X,
 
@@ -64,20 +64,21 @@ def random_states(model: Model, n: int, seed: int = 0, dtype: torch.dtype = torc
 class BaseParameters:
     """The identifiable combinations of a model's standard parameters for one regressor kind.
 
-    Attributes:
-        kind: ``"torque"``, ``"wrench"`` or ``"both"``.
-        columns: (n_base,) long, indices into the flattened nb*10 parameters of the independent columns
-            (ascending).
-        K: (n_base, nb*10) float64: ``beta = K @ phi.flatten()`` and ``Y.flatten(-2) == Y.flatten(-2)[...,
-            columns] @ K`` for every state.
-        n_base: number of base parameters (the numerical rank).
-        names: name of each base parameter: its independent column's ``"<body>.<parameter>"``.
-        expressions: ``"beta_k = ..."`` for each base parameter, in the standard parameters' names.
-        unidentifiable: names of the parameters that never act (columns zero to rounding: norm below 1e-10
-            times the largest column norm).
-        r_diag: the pivoted ``|R_ii| / |R_11|`` (all nb*10 of them): the rank gap is between entries
-            ``n_base - 1`` and ``n_base``.
-        tol: the relative tolerance used; n_samples, seed: the random states used.
+    Fields:
+
+        - ``kind``: ``"torque"``, ``"wrench"`` or ``"both"``.
+        - ``columns``: (n_base,) long, indices into the flattened nb*10 parameters of the independent columns
+          (ascending).
+        - ``K``: (n_base, nb*10) float64: ``beta = K @ phi.flatten()`` and ``Y.flatten(-2) == Y.flatten(-2)[...,
+          columns] @ K`` for every state.
+        - ``n_base``: number of base parameters (the numerical rank).
+        - ``names``: name of each base parameter: its independent column's ``"<body>.<parameter>"``.
+        - ``expressions``: ``"beta_k = ..."`` for each base parameter, in the standard parameters' names.
+        - ``unidentifiable``: names of the parameters that never act (columns zero to rounding: norm below 1e-10
+          times the largest column norm).
+        - ``r_diag``: the pivoted ``|R_ii| / |R_11|`` (all nb*10 of them): the rank gap is between entries
+          ``n_base - 1`` and ``n_base``.
+        - ``tol``: the relative tolerance used; n_samples, seed: the random states used.
     """
     kind: str
     columns: torch.Tensor

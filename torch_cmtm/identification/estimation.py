@@ -4,7 +4,7 @@ Data: states ``(q, qd, qdd)`` (..., n) and measured joint torques ``tau`` (..., 
 ``wrench`` (..., 6) (world frame about the origin, as :func:`torch_cmtm.external_wrench`), every leading
 index one sample. The stacked base regressor ``W = [Y_1(x_1); Y_1(x_2); ...]`` (rows: samples x channels,
 columns: the base parameters of :func:`torch_cmtm.base_parameters`) gives ``y = W beta + noise``; the
-weighted least-squares estimate and its usual statistics (e.g. Gautier 1997; Swevers et al. 1997) are
+weighted least-squares estimate and its usual statistics (e.g. Gautier 1997; Swevers et al. 1997) are::
 
     beta = (W^T D W)^-1 W^T D y,   sigma^2 = |r|_D^2 / (rows - n_base),   cov(beta) = sigma^2 (W^T D W)^-1,
 
@@ -87,18 +87,19 @@ def _weights(weights, y: torch.Tensor, who: str) -> torch.Tensor:
 class IdentificationResult:
     """Outcome of :func:`identify_base_parameters`.
 
-    Attributes:
-        beta: (n_base,) the estimated base parameters (``base.names`` order).
-        std: (n_base,) their standard deviations ``sqrt(diag(sigma^2 (W^T D W)^-1))``.
-        relative_std: (n_base,) ``std / |beta|`` (100x: the literature's %sigma).
-        covariance: (n_base, n_base) ``sigma^2 (W^T D W)^-1``.
-        residual: the measurements minus the prediction, shaped like the measurements (..., rows).
-        rms: (rows,) root-mean-square residual of every channel (torque rows, then wrench rows).
-        sigma2: the residual variance estimate ``|r|_D^2 / (n_rows - n_base)``.
-        condition_number: of the column-normalised, weighted stacked base regressor.
-        singular_values: of that matrix (descending).
-        rank: its numerical rank (``n_base`` unless the data are rank deficient and ``on_rank_deficient="warn"``).
-        base: the :class:`BaseParameters` used; kind: ``"torque"``, ``"wrench"`` or ``"both"``.
+    Fields:
+
+        - ``beta``: (n_base,) the estimated base parameters (``base.names`` order).
+        - ``std``: (n_base,) their standard deviations ``sqrt(diag(sigma^2 (W^T D W)^-1))``.
+        - ``relative_std``: (n_base,) ``std / |beta|`` (100x: the literature's %sigma).
+        - ``covariance``: (n_base, n_base) ``sigma^2 (W^T D W)^-1``.
+        - ``residual``: the measurements minus the prediction, shaped like the measurements (..., rows).
+        - ``rms``: (rows,) root-mean-square residual of every channel (torque rows, then wrench rows).
+        - ``sigma2``: the residual variance estimate ``|r|_D^2 / (n_rows - n_base)``.
+        - ``condition_number``: of the column-normalised, weighted stacked base regressor.
+        - ``singular_values``: of that matrix (descending).
+        - ``rank``: its numerical rank (``n_base`` unless the data are rank deficient and ``on_rank_deficient="warn"``).
+        - ``base``: the :class:`BaseParameters` used; kind: ``"torque"``, ``"wrench"`` or ``"both"``.
     """
     beta: torch.Tensor
     std: torch.Tensor
@@ -212,8 +213,8 @@ def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BasePara
                                smooth: bool = False, temperature: float = 0.05, gravity=None) -> torch.Tensor:
     """Condition number of the stacked base regressor of trajectories: the persistent-excitation cost.
 
-    ``q`` (*batch, T, nq), ``qd``, ``qdd`` (*batch, T, nv): dim -2 indexes the T samples of one trajectory,
-    leading dims independent trajectories; the result is (*batch,). The matrix is ``W`` (T rows x channels,
+    ``q`` ``(*batch, T, nq)``, ``qd``, ``qdd`` ``(*batch, T, nv)``: dim -2 indexes the T samples of one trajectory,
+    leading dims independent trajectories; the result is ``(*batch,)``. The matrix is ``W`` (T rows x channels,
     n_base) of the base parameters (``base``, computed for ``kind`` when None), its columns scaled by
     ``scaling``:
 

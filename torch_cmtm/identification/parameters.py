@@ -8,7 +8,7 @@ Per body (the fixed-joint-merged links, in ``model.body_names`` order) ten numbe
 the mass, the first moment ``h = m c`` and the rotational inertia ``I`` about the body frame's origin, in
 the body frame (the conventions page, docs/conventions.md). They enter Eq. (16) linearly.
 
-A body is *physically consistent* when some mass density realises it; with the 4 x 4 pseudo-inertia
+A body is *physically consistent* when some mass density realises it; with the 4 x 4 pseudo-inertia::
 
     J = [[Sigma, h], [h^T, m]],   Sigma = tr(I)/2 E - I   (the second moment of the density)
 
@@ -104,15 +104,16 @@ def parameters_from_pseudo_inertia(J: torch.Tensor) -> torch.Tensor:
 class Consistency:
     """Per-body physical consistency of standard parameters (see the module docstring).
 
-    Attributes:
-        consistent: (nb,) bool, the pseudo-inertia is positive definite (all three conditions hold).
-        mass: (nb,) the masses.
-        principal_inertias: (nb, 3) eigenvalues of the inertia about the centre of mass (ascending; zero
-            for a massless body).
-        triangle_margin: (nb,) ``min(l_i + l_j - l_k)`` over the principal inertias (> 0 when the strict
-            triangle inequalities hold).
-        pseudo_inertia_min_eigenvalue: (nb,) the smallest eigenvalue of ``J``.
-        problems: one message per inconsistent body, naming it.
+    Fields:
+
+        - ``consistent``: (nb,) bool, the pseudo-inertia is positive definite (all three conditions hold).
+        - ``mass``: (nb,) the masses.
+        - ``principal_inertias``: (nb, 3) eigenvalues of the inertia about the centre of mass (ascending; zero
+          for a massless body).
+        - ``triangle_margin``: (nb,) ``min(l_i + l_j - l_k)`` over the principal inertias (> 0 when the strict
+          triangle inequalities hold).
+        - ``pseudo_inertia_min_eigenvalue``: (nb,) the smallest eigenvalue of ``J``.
+        - ``problems``: one message per inconsistent body, naming it.
     """
     consistent: torch.Tensor
     mass: torch.Tensor

@@ -2,7 +2,7 @@
 
 Every body's 4 x 4 pseudo-inertia ``J = [[Sigma, h], [h^T, m]]`` (:mod:`.parameters`) is positive definite
 exactly when the body is physically consistent. Rucker and Wensing ("Smooth parameterization of rigid-body
-inertia", IEEE RA-L 2022) write it through a triangular factor with exponentiated diagonal; here
+inertia", IEEE RA-L 2022) write it through a triangular factor with exponentiated diagonal; here::
 
     J = U U^T,   U = [[e^a1, s12, s13, t1],
                       [0,    e^a2, s23, t2],
@@ -13,11 +13,12 @@ so that ``m = e^(2 a4)``, ``h = e^a4 t`` and ``Sigma = U_3 U_3^T`` (U_3 the firs
 ``theta = [a1, a2, a3, a4, s12, s13, s23, t1, t2, t3]`` gives a consistent body and every consistent body
 has exactly one theta (the reversed Cholesky factor of J): an unconstrained, smooth parameterisation for
 any torch optimiser. :class:`LogCholeskyParameters` holds theta as an ``nn.Parameter`` (nb, 10) (or
-(*batch, nb, 10)); :func:`fit_inertial_parameters` fits it to measured torques / wrenches.
+``(*batch, nb, 10)``); :func:`fit_inertial_parameters` fits it to measured torques / wrenches.
 """
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import List, Optional, Union
 
@@ -25,7 +26,8 @@ import torch
 from torch import nn
 
 from ..model import Model
-from .parameters import check_parameters, inertial_parameters, parameters_from_pseudo_inertia, pseudo_inertia
+from .parameters import (check_parameters, inertial_parameters, parameters_from_pseudo_inertia, physical_consistency,
+                         pseudo_inertia)
 from .regressor import regressor
 
 __all__ = ["LogCholeskyParameters", "log_cholesky_from_parameters", "parameters_from_log_cholesky",
@@ -76,13 +78,13 @@ def _nearest_consistent(phi: torch.Tensor, rel: float = 1e-6) -> torch.Tensor:
 
 
 class LogCholeskyParameters(nn.Module):
-    """Physically consistent inertial parameters as an ``nn.Module``: ``theta`` (*batch, nb, 10) is an
+    """Physically consistent inertial parameters as an ``nn.Module``: ``theta`` ``(*batch, nb, 10)`` is an
     ``nn.Parameter`` of log-Cholesky coordinates and ``forward()`` returns the standard parameters
-    (*batch, nb, 10) (``[m, m c, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` about the body frame origin), every
+    ``(*batch, nb, 10)`` (``[m, m c, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` about the body frame origin), every
     body consistent by construction. Bodies listed in ``fixed`` keep their initial parameters.
 
     Args:
-        phi0: initial parameters (*batch, nb, 10); bodies that are not strictly consistent (massless links,
+        phi0: initial parameters ``(*batch, nb, 10)``; bodies that are not strictly consistent (massless links,
             CAD inertias violating the triangle inequality) start from the nearest consistent pseudo-inertia
             (eigenvalues raised to 1e-6 of their scale).
         fixed: optional (nb,) bool, bodies not to fit (their rows of theta get no gradient).
@@ -109,7 +111,7 @@ class LogCholeskyParameters(nn.Module):
         self.register_buffer("phi_fixed", phi0.clone())
 
     def forward(self) -> torch.Tensor:
-        """The standard parameters (*batch, nb, 10)."""
+        """The standard parameters ``(*batch, nb, 10)``."""
         phi = parameters_from_log_cholesky(self.theta)
         if bool(self.fixed.any()):
             phi = torch.where(self.fixed[:, None], self.phi_fixed, phi)
@@ -132,15 +134,16 @@ def entropic_divergence(J: torch.Tensor, J0: torch.Tensor) -> torch.Tensor:
 class FitInfo:
     """Details of :func:`fit_inertial_parameters`.
 
-    Attributes:
-        phi: (nb, 10) the fitted parameters (consistent).
-        parameterization: the :class:`LogCholeskyParameters` module (its ``theta`` after the fit).
-        rms: (rows,) root-mean-square residual of every channel (torque rows, then wrench rows).
-        data_loss: the final weighted mean squared residual; prior_loss: the prior term (weighted).
-        history: F after every step at the final prior weight; n_steps: the number of steps in all;
-            converged: whether the stopping test at the final weight was met.
-        noise_variance: the residual variance ``s^2`` of the unconstrained least-squares fit, which scales
-            the data term.
+    Fields:
+
+        - ``phi``: (nb, 10) the fitted parameters (consistent).
+        - ``parameterization``: the :class:`LogCholeskyParameters` module (its ``theta`` after the fit).
+        - ``rms``: (rows,) root-mean-square residual of every channel (torque rows, then wrench rows).
+        - ``data_loss``: the final weighted mean squared residual; prior_loss: the prior term (weighted).
+        - ``history``: F after every step at the final prior weight; n_steps: the number of steps in all;
+          converged: whether the stopping test at the final weight was met.
+        - ``noise_variance``: the residual variance ``s^2`` of the unconstrained least-squares fit, which scales
+          the data term.
     """
     phi: torch.Tensor
     parameterization: LogCholeskyParameters
@@ -161,7 +164,7 @@ def fit_inertial_parameters(model: Model, q, qd, qdd, tau=None, wrench=None, wei
     """A physically consistent model fitted to measured torques and/or wrenches.
 
     Minimises, over physically consistent parameters (positive mass, positive definite inertia satisfying
-    the triangle inequalities, for every body),
+    the triangle inequalities, for every body)::
 
         F(phi) = sum D r^2 / s^2  +  prior_weight * sum_b d(J_b, J_b^prior)
 
@@ -219,6 +222,13 @@ def fit_inertial_parameters(model: Model, q, qd, qdd, tau=None, wrench=None, wei
 
     phi_prior = params_of(prior, "prior").cpu()
     phi_init = params_of(init, "init").cpu() if init is not None else phi_prior
+    for name, x in (("prior", phi_prior), ("init", phi_init if init is not None else None)):
+        if x is not None:
+            problems = physical_consistency(x, model.body_names).problems
+            if problems:
+                warnings.warn(f"{who}: the {name} is not physically consistent ({'; '.join(problems)}); those "
+                              "bodies start from (and are pulled towards) the nearest consistent pseudo-inertia",
+                              stacklevel=2)
     fixed_mask = _fixed_mask(model, fixed, who)
     with torch.no_grad():
         Y = regressor(model, q, qd, qdd, kind, gravity, who=who).to(torch.float64).cpu()

@@ -40,7 +40,7 @@ def joint_torque_regressor(model: Model, q, qd, qdd, gravity=None) -> torch.Tens
     >>> _ = b.add_link("base").add_link("arm", mass=2.0, com=(0.0, 0.0, 0.5))
     >>> _ = b.add_joint("j", "revolute", "base", "arm", axis=(0, 1, 0))
     >>> model = b.build()
-    >>> q, qd, qdd = torch.tensor([[0.3]]), torch.tensor([[1.0]]), torch.tensor([[2.0]])
+    >>> q, qd, qdd = (torch.tensor([[x]], dtype=torch.float64) for x in (0.3, 1.0, 2.0))
     >>> Y = tc.joint_torque_regressor(model, q, qd, qdd)
     >>> tau = torch.einsum("...vbk,bk->...v", Y, tc.inertial_parameters(model))
     >>> torch.allclose(tau, tc.inverse_dynamics(model, q, qd, qdd))
