@@ -86,13 +86,16 @@ inline void body_regressor(const T* v, const T* a, T* Y) {
 
 // W = A(p, R)^{-T} Yb column by column; Yb column-major, W row-major (6 rows of kParams) so that the
 // row products S^T W below run along contiguous memory.
-template <typename T>
+// kStride >= kParams is the row stride of W (the forward kernel pads rows to 12 for whole SIMD vectors).
+template <typename T, int kStride = kParams>
 inline void world_regressor(const T* R, const T* p, const T* Yb, T* W) {
   for (int k = 0; k < kParams; ++k) {
     T c[6];
     sm::transform_force(R, p, Yb + 6 * k, c);
-    for (int s = 0; s < 6; ++s) W[s * kParams + k] = c[s];
+    for (int s = 0; s < 6; ++s) W[s * kStride + k] = c[s];
   }
+  for (int k = kParams; k < kStride; ++k)
+    for (int s = 0; s < 6; ++s) W[s * kStride + k] = T(0);
 }
 
 // Large outputs are written once, front to back: ask the kernel for transparent huge pages on them (an
@@ -119,31 +122,42 @@ inline std::vector<char> subtree_table(int64_t nb, const int64_t* parent) {
   return desc;
 }
 
+constexpr int kPad = 12;  // padded row stride of W in the forward kernel
+
 template <typename T, bool kWrench>
 void regressor_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
                       int64_t bas, T* out) {
   const int64_t nb = m.nb, nv = m.nv, ncol = nb * kParams;
   const std::vector<char> desc = subtree_table(nb, m.parent);
-  std::vector<int64_t> dof_body(nv);
+  std::vector<int64_t> dof_body(nv), lo(nv), hi(nv);
+  std::vector<char> contiguous(nv);
   for (int64_t b = 0; b < nb; ++b)
     for (int64_t j = 0; j < m.nqj[b]; ++j) dof_body[m.q_start[b] + j] = b;
+  for (int64_t i = 0; i < nv; ++i) {  // the subtree of dof i's body as a range [lo, hi) (depth-first order)
+    const char* row = desc.data() + dof_body[i] * nb;
+    lo[i] = dof_body[i];
+    hi[i] = lo[i];
+    while (hi[i] < nb && row[hi[i]]) ++hi[i];
+    contiguous[i] = 1;
+    for (int64_t d = hi[i]; d < nb; ++d) contiguous[i] &= !row[d];
+  }
   at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
-    std::vector<T> buf(nb * 36 + nb * 6 * kParams + nv * 6);
+    std::vector<T> buf(nb * 36 + nb * 6 * kPad + nv * 6);
     T *R = buf.data(), *p = R + 9 * nb, *Rr = p + 3 * nb, *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb;
-    T *W = a + 6 * nb, *S = W + 6 * kParams * nb;
+    T *W = a + 6 * nb, *S = W + 6 * kPad * nb;
     for (int64_t n = begin; n < end; ++n) {
       forward_sample<T>(m, q + nv * n, qd + nv * n, qdd + nv * n, ba + bas * n, R, p, Rr, pr, v, a, nullptr,
                         nullptr, nullptr, nullptr);
       for (int64_t b = 0; b < nb; ++b) {
         T Yb[6 * kParams];
         body_regressor(v + 6 * b, a + 6 * b, Yb);
-        world_regressor(R + 9 * b, p + 3 * b, Yb, W + 6 * kParams * b);
+        world_regressor<T, kPad>(R + 9 * b, p + 3 * b, Yb, W + 6 * kPad * b);
       }
       if (kWrench) {
         T* o = out + 6 * ncol * n;
         for (int s = 0; s < 6; ++s)
           for (int64_t b = 0; b < nb; ++b)
-            std::memcpy(o + s * ncol + b * kParams, W + 6 * kParams * b + s * kParams, sizeof(T) * kParams);
+            std::memcpy(o + s * ncol + b * kParams, W + 6 * kPad * b + s * kPad, sizeof(T) * kParams);
         continue;
       }
       // world joint axes S_i = A_{b(i)} K_i e_j
@@ -160,18 +174,22 @@ void regressor_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd,
         const T* Si = S + 6 * i;
         const char* row_desc = desc.data() + dof_body[i] * nb;
         T* orow = o + i * ncol;
-        for (int64_t d = 0; d < nb; ++d) {
-          T* od = orow + d * kParams;
-          if (!row_desc[d]) {
-            std::memset(od, 0, sizeof(T) * kParams);
-            continue;
-          }
-          const T* Wd = W + 6 * kParams * d;
-          T acc[kParams];
-          for (int k = 0; k < kParams; ++k) acc[k] = Si[0] * Wd[k];
+        auto block = [&](int64_t d) {  // Y[i, d] = S_i^T W_d, 12 lanes (whole vectors), 10 kept
+          const T* Wd = W + 6 * kPad * d;
+          T acc[kPad];
+          for (int k = 0; k < kPad; ++k) acc[k] = Si[0] * Wd[k];
           for (int s = 1; s < 6; ++s)
-            for (int k = 0; k < kParams; ++k) acc[k] += Si[s] * Wd[s * kParams + k];
-          for (int k = 0; k < kParams; ++k) od[k] = acc[k];
+            for (int k = 0; k < kPad; ++k) acc[k] += Si[s] * Wd[s * kPad + k];
+          std::memcpy(orow + d * kParams, acc, sizeof(T) * kParams);
+        };
+        if (contiguous[i]) {
+          std::memset(orow, 0, sizeof(T) * kParams * lo[i]);
+          for (int64_t d = lo[i]; d < hi[i]; ++d) block(d);
+          std::memset(orow + kParams * hi[i], 0, sizeof(T) * kParams * (nb - hi[i]));
+          continue;
+        }
+        for (int64_t d = 0; d < nb; ++d) {
+          if (row_desc[d]) block(d); else std::memset(orow + d * kParams, 0, sizeof(T) * kParams);
         }
       }
     }
