@@ -97,12 +97,24 @@ def inertia_requires_grad(m) -> bool:
     return _wrapped(m.M) or (torch.is_grad_enabled() and m.M.requires_grad)
 
 
+def _plain_values(t: torch.Tensor) -> torch.Tensor:
+    """The values of ``t`` without autograd or torch.func grad-tracking wrappers (torch.func.grad / jacrev /
+    jacfwd over the inertial parameters); a vmap over them is refused."""
+    t = t.detach()
+    while _wrapped(t):
+        if not torch._C._functorch.is_gradtrackingtensor(t):
+            raise NotImplementedError("torch_cmtm: torch.func.vmap over a model's inertial parameters is not "
+                                      "supported (differentiate w.r.t. them with autograd, grad or jacrev)")
+        t = torch._C._functorch.get_unwrapped(t).detach()
+    return t
+
+
 def _split_inertia(m):
     """``(md, dphi)``: the model with detached inertias (cached on ``m``) and ``phi - phi.detach()``, zero in
     value and carrying the gradient of the parameters ``phi`` (nb, 10) behind ``m.M``."""
     cached = m.__dict__.get("_detached_inertia")
     if cached is None or cached[0] is not m.M:
-        cached = m._detached_inertia = (m.M, m._with_inertia(m.M.detach()))
+        cached = m._detached_inertia = (m.M, m._with_inertia(_plain_values(m.M)))
     phi = reg.parameters_from_inertia(m.M)
     return cached[1], phi - phi.detach()
 
