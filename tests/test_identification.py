@@ -7,6 +7,7 @@ whose inertias were perturbed (not by torch_cmtm); ``torch.autograd.gradcheck`` 
 """
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -27,7 +28,7 @@ ARM = os.path.join(ROOT, "models", "spherical_arm.xml")
 
 
 def rel_err(a, b) -> float:
-    a, b = torch.as_tensor(a).double(), torch.as_tensor(b).double()
+    a, b = torch.as_tensor(a).detach().double(), torch.as_tensor(b).detach().double()
     return float((a - b).abs().max() / b.abs().max().clamp_min(1e-300))
 
 
@@ -254,7 +255,7 @@ def test_condition_number_value():
     c0 = tc.regressor_condition_number(m, q, qd, qdd, base=base, scaling="none")
     assert abs(float(c0) - np.linalg.cond(W)) < 1e-9 * float(c0)
     s = tc.regressor_condition_number(m, q, qd, qdd, base=base, smooth=True, temperature=0.05)
-    assert float(np.log(c)) <= float(s) <= float(np.log(c)) + 2 * 0.05 * np.log(base.n_base) + 1e-12
+    assert math.log(float(c)) <= float(s) <= math.log(float(c)) + 2 * 0.05 * math.log(base.n_base) + 1e-12
     # batch of trajectories: dim -2 is the sample axis
     cb = tc.regressor_condition_number(m, q.reshape(2, 30, -1), qd.reshape(2, 30, -1), qdd.reshape(2, 30, -1), base=base)
     assert cb.shape == (2,)
@@ -415,3 +416,15 @@ def test_parameterisation_in_a_torch_pipeline():
         losses.append(float(loss))
     assert losses[-1] < 0.5 * losses[0]
     assert tc.physical_consistency(p().detach()).problems == []
+
+
+def test_log_cholesky_module_batched():
+    """A batch of parameterisations (*batch, nb, 10), e.g. one model per trajectory in a learning pipeline."""
+    m = PAIRS["panda"][0]
+    phi = tc.inertial_parameters(m)
+    p = LogCholeskyParameters(phi.expand(3, 2, m.nb, 10), fixed=torch.tensor([True] + [False] * (m.nb - 1)))
+    assert p.theta.shape == (3, 2, m.nb, 10) and p().shape == (3, 2, m.nb, 10)
+    assert rel_err(p()[2, 1], phi) < 1e-10
+    p().sum().backward()
+    assert float(p.theta.grad[..., 0, :].abs().max()) == 0.0  # the fixed body gets no gradient
+    assert float(p.theta.grad[..., 1:, :].abs().max()) > 0.0
