@@ -130,8 +130,9 @@ def _inertia_free(fn):
 
 
 def _linear_in_inertia(term):
-    """``fn(m, q, ...)`` is linear in the inertial parameters: with ``term(md, dphi, q, ...)`` its exact
-    first-order dependence on them (zero in value), ``fn(md, ...) + term``."""
+    """``fn(m, q, ...)`` is linear in the inertial parameters phi, ``fn = Y phi`` with ``Y = term(md, q, ...)``
+    (..., nb, 10) its regressor: returns ``fn(md, ...) + einsum(Y, phi - phi.detach())``, the value with
+    detached inertias plus a zero-valued term carrying the exact gradient w.r.t. phi."""
     def deco(fn):
         @functools.wraps(fn)
         def wrapper(m, *args):
