@@ -172,7 +172,7 @@ def identify_base_parameters(model: Model, q, qd, qdd, tau=None, wrench=None, we
         if on_rank_deficient == "raise":
             raise IdentificationError(msg)
         warnings.warn(msg, stacklevel=2)
-    inv_s = torch.where(torch.arange(s.numel()) < rank, 1.0 / s, torch.zeros_like(s))
+    inv_s = torch.where(torch.arange(s.numel(), device=s.device) < rank, 1.0 / s, torch.zeros_like(s))
     beta = (Vh.T @ (inv_s * (U.T @ b))) / scale
     r = y - (Wb @ beta)
     dof = max(n_rows - base.n_base, 1)

@@ -137,7 +137,7 @@ def physical_consistency(x: Union[Model, torch.Tensor], names=None) -> Consisten
     if isinstance(x, Model):
         names = x.body_names if names is None else names
         x = inertial_parameters(x)
-    phi = torch.as_tensor(x).detach().to(torch.float64)
+    phi = torch.as_tensor(x).detach().to(device="cpu", dtype=torch.float64)
     if phi.dim() != 2 or phi.shape[-1] != 10:
         raise ValueError(f"physical_consistency: expected parameters of shape (nb, 10), got {tuple(phi.shape)}")
     nb = phi.shape[0]
