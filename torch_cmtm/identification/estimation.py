@@ -161,7 +161,12 @@ def identify_base_parameters(model: Model, q, qd, qdd, tau=None, wrench=None, we
                                   "parameters: give more samples")
     norms = A.norm(dim=0)
     scale = torch.where(norms > 0, norms, torch.ones_like(norms))
-    U, s, Vh = torch.linalg.svd(A / scale, full_matrices=False)
+    # QR of [A / scale, b] = Q [[R, z], [0, rho]] (z = Q^T b), then the SVD of the small R: the singular values
+    # of the normalised regressor and the least-squares solution without forming Q
+    n = base.n_base
+    Raug = torch.linalg.qr(torch.cat((A / scale, b[:, None]), -1), mode="r").R
+    U, s, Vh = torch.linalg.svd(Raug[:n, :n])
+    z = Raug[:n, n]
     rank = int((s > rcond * s[0]).sum()) if s.numel() and float(s[0]) > 0 else 0
     if rank < base.n_base:
         combos = [base.describe(Vh[k] / scale) for k in range(rank, base.n_base)]
@@ -173,7 +178,7 @@ def identify_base_parameters(model: Model, q, qd, qdd, tau=None, wrench=None, we
             raise IdentificationError(msg)
         warnings.warn(msg, stacklevel=2)
     inv_s = torch.where(torch.arange(s.numel(), device=s.device) < rank, 1.0 / s, torch.zeros_like(s))
-    beta = (Vh.T @ (inv_s * (U.T @ b))) / scale
+    beta = (Vh.T @ (inv_s * (U.T @ z))) / scale
     r = y - (Wb @ beta)
     dof = max(n_rows - base.n_base, 1)
     sigma2 = float(((r * w.sqrt()) ** 2).sum()) / dof
