@@ -413,7 +413,7 @@ def test_parameterisation_in_a_torch_pipeline():
         loss = (tc.inverse_dynamics(m.with_inertial_parameters(p()), q, qd, qdd) - tau).square().mean()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[-1] < 0.5 * losses[0]
     assert tc.physical_consistency(p().detach()).problems == []
 
