@@ -62,6 +62,8 @@ setup(
         "mujoco",
         "tqdm",
         "matplotlib",
+        "scipy",
+        "threadpoolctl",
     ],
     extras_require={"test": ["pytest", "pin", "example-robot-data", "scipy"]},
     ext_modules=ext_modules,

@@ -126,6 +126,7 @@ def base_parameters(model: Model, kind: str = "torque", n_samples: Optional[int]
     by QR with column pivoting of the regressor stacked over ``n_samples`` random states (Gautier's method).
 
     ``n_samples`` defaults to enough states for four times as many rows as columns (at least 20);
+    the QR (``scipy.linalg.qr(pivoting=True)``) runs on ``torch.get_num_threads()`` BLAS threads;
     ``tol`` is the rank tolerance relative to the largest ``|R_ii|`` of the unit-norm columns; ``seed``
     seeds :func:`random_states`. Floating and fixed bases alike (a floating base's torque regressor and
     its wrench regressor differ by the joints' rows only).
@@ -163,7 +164,11 @@ def base_parameters(model: Model, kind: str = "torque", n_samples: Optional[int]
     zero = norms <= 1e-10 * norms.max() if norms.size and norms.max() > 0 else np.ones(ncol, dtype=bool)
     scale = np.where(zero, 1.0, norms)
     import scipy.linalg
-    _, R, piv = scipy.linalg.qr(np.where(zero, 0.0, Yn / scale), mode="economic", pivoting=True)
+    from threadpoolctl import threadpool_limits
+    # scipy's BLAS threads follow torch's intra-op thread count (an oversubscribed multithreaded BLAS is slower
+    # than one thread by orders of magnitude on a loaded machine)
+    with threadpool_limits(torch.get_num_threads(), user_api="blas"):
+        _, R, piv = scipy.linalg.qr(np.where(zero, 0.0, Yn / scale), mode="economic", pivoting=True)
     d = np.abs(np.diag(R))
     d = np.concatenate((d, np.zeros(ncol - d.shape[0])))
     r_diag = d / d[0] if d[0] > 0 else d
