@@ -87,12 +87,23 @@ inline void body_regressor(const T* v, const T* a, T* Y) {
 // W = A(p, R)^{-T} Yb column by column; Yb column-major, W row-major (6 rows of kParams) so that the
 // row products S^T W below run along contiguous memory.
 // kStride >= kParams is the row stride of W (the forward kernel pads rows to 12 for whole SIMD vectors).
+// Yb's zero blocks are skipped: column 0 is [a'; 0] -> [R a'; p x R a'], columns 4-9 are [0; n] -> [0; R n].
 template <typename T, int kStride = kParams>
 inline void world_regressor(const T* R, const T* p, const T* Yb, T* W) {
-  for (int k = 0; k < kParams; ++k) {
-    T c[6];
+  T c[6];
+  sm::mv3(R, Yb, c);
+  sm::cross(p, c, c + 3);
+  for (int s = 0; s < 6; ++s) W[s * kStride] = c[s];
+  for (int k = 1; k < 4; ++k) {
     sm::transform_force(R, p, Yb + 6 * k, c);
     for (int s = 0; s < 6; ++s) W[s * kStride + k] = c[s];
+  }
+  for (int k = 4; k < kParams; ++k) {
+    sm::mv3(R, Yb + 6 * k + 3, c);
+    for (int s = 0; s < 3; ++s) {
+      W[s * kStride + k] = T(0);
+      W[(s + 3) * kStride + k] = c[s];
+    }
   }
   for (int k = kParams; k < kStride; ++k)
     for (int s = 0; s < 6; ++s) W[s * kStride + k] = T(0);
