@@ -326,3 +326,29 @@ def test_cost_terms_get_parameter_gradients():
     Y = tc.joint_torque_regressor(m, q, qd, qdd)
     tau = tc.inverse_dynamics(m, q, qd, qdd)
     assert rel_err(p.grad, torch.einsum("nv,nvbk->bk", 2 * tau, Y)) < 1e-12
+
+
+def test_portable_and_avx2_builds_agree():
+    """The regressor kernels (forward and backward) give the same numbers in both builds of the extension."""
+    if tc._cpp.variant() != "avx2":
+        pytest.skip("the AVX2 build is not used on this CPU")
+    import subprocess
+    import sys
+    import tempfile
+    code = ("import sys, torch, torch_cmtm as tc; from torch_cmtm import _cpp; from oracles import load_pair, "
+            "random_state; m, _ = load_pair('talos'); q, qd, qdd = (torch.tensor(x) for x in random_state(m, 4, seed=1)); "
+            "x = q.clone().requires_grad_(); Y = tc.joint_torque_regressor(m, x, qd, qdd); "
+            "(Y * torch.arange(Y.numel(), dtype=Y.dtype).reshape(Y.shape).sin()).sum().backward(); "
+            "torch.save((_cpp.variant(), Y.detach(), x.grad, tc.external_wrench_regressor(m, q, qd, qdd)), sys.argv[1])")
+    env0 = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests"),
+                                                       os.environ.get("PYTHONPATH", "")]))
+    with tempfile.TemporaryDirectory() as d:
+        outs = []
+        for cap in ("", "default"):
+            env = dict(env0, ATEN_CPU_CAPABILITY=cap) if cap else env0
+            path = os.path.join(d, f"out{cap}.pt")
+            subprocess.run([sys.executable, "-c", code, path], check=True, env=env, cwd=ROOT)
+            outs.append(torch.load(path))
+    assert [o[0] for o in outs] == ["avx2", "portable"]
+    for a, b in zip(outs[0][1:], outs[1][1:]):
+        assert rel_err(a, b) < 1e-13
