@@ -121,8 +121,9 @@ def bench_condition_number(m, repeats):
     value_and_grad()
     g = curve.coef.grad.detach().clone()
     n_par = g.numel()
-    # central differences along random directions (and single coordinates)
-    h = 1e-6
+    # central differences along random directions (and a single coordinate); h = 1e-4: the cost's rounding is
+    # about kappa^2 eps relative (its singular values come from the Gram matrix), the truncation error O(h^2)
+    h = 1e-4
     dirs = [torch.randn(g.shape, generator=gen, dtype=torch.float64) for _ in range(3)]
     E = torch.zeros_like(g)
     E[1, 10] = 1.0
