@@ -234,9 +234,9 @@ def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BasePara
     ``log(s_max / s_min)`` and that plus ``2 t log n_base``.
 
     The singular values are computed as the square roots of the eigenvalues of the column-scaled Gram matrix
-    ``W^T W`` (n_base x n_base: one pass over the tall W), or by ``torch.linalg.svdvals`` of W itself when
-    that matrix is too ill-conditioned for them (kappa above about 7e4 in float64, always in float32), so the
-    value is accurate either way.
+    ``W^T W`` (n_base x n_base: one pass over the tall W; relative rounding about ``kappa^2 eps``), or by
+    ``torch.linalg.svdvals`` of W itself when that would exceed about 1e-8 (kappa above about 7e3 in float64,
+    always in float32).
 
     Differentiable w.r.t. ``q``, ``qd``, ``qdd`` (and so trajectory parameters): the regressor's derivatives
     come from the link-state Jacobians (Eq. 27) through :class:`torch_cmtm.autograd.RegressorFn`, the
@@ -273,7 +273,7 @@ def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BasePara
     if c is not None:
         Gm = Gm * c[..., :, None] * c[..., None, :]
     lam = torch.linalg.eigvalsh(Gm).flip(-1)  # descending
-    if bool((lam[..., -1] <= 1e6 * torch.finfo(A.dtype).eps * lam[..., 0]).any()):
+    if bool((lam[..., -1] <= 1e8 * torch.finfo(A.dtype).eps * lam[..., 0]).any()):
         s = torch.linalg.svdvals(A if c is None else A * c[..., None, :])
     else:
         s = lam.sqrt()
