@@ -99,8 +99,8 @@ def bench_condition_number(m, repeats):
     traj = trajectory.JointTrajectory(m, curve)
     t = torch.linspace(0.0, duration, T, dtype=torch.float64)
 
-    def cost(smooth=True):
-        return tc.regressor_condition_number(m, *traj(t), base=base, smooth=smooth)
+    def cost(smooth=True, method="gram"):
+        return tc.regressor_condition_number(m, *traj(t), base=base, smooth=smooth, method=method)
 
     def value():
         with torch.no_grad():
@@ -109,6 +109,12 @@ def bench_condition_number(m, repeats):
     def value_and_grad():
         curve.coef.grad = None
         c = cost()
+        c.backward()
+        return c
+
+    def value_and_grad_svd():
+        curve.coef.grad = None
+        c = cost(method="svd")
         c.backward()
         return c
 
@@ -121,28 +127,27 @@ def bench_condition_number(m, repeats):
     value_and_grad()
     g = curve.coef.grad.detach().clone()
     n_par = g.numel()
-    # central differences along random directions (and a single coordinate); h = 1e-4: the cost's rounding is
-    # about kappa^2 eps relative (its singular values come from the Gram matrix), the truncation error O(h^2)
-    h = 1e-4
+    # central differences along random directions (and a single coordinate) of the cost evaluated exactly
+    # (method="svd"): the default's Gram-matrix rounding, ~kappa^2 eps, would dominate differences at small h
+    h = 1e-5
     dirs = [torch.randn(g.shape, generator=gen, dtype=torch.float64) for _ in range(3)]
     E = torch.zeros_like(g)
     E[1, 10] = 1.0
     dirs.append(E)
     errs = []
-    t0 = time.perf_counter()
     with torch.no_grad():
         base_coef = curve.coef.detach().clone()
         for d in dirs:
             d = d / d.norm()
             curve.coef.copy_(base_coef + h * d)
-            fp = float(cost())
+            fp = float(cost(method="svd"))
             curve.coef.copy_(base_coef - h * d)
-            fm = float(cost())
+            fm = float(cost(method="svd"))
             fd = (fp - fm) / (2 * h)
             an = float((g * d).sum())
             errs.append(abs(fd - an) / max(abs(an), 1e-300))
         curve.coef.copy_(base_coef)
-    t_eval_fd = (time.perf_counter() - t0) / (2 * len(dirs))
+    t_eval_fd = min(times_v)  # a central-difference gradient evaluates the (default, Gram) cost 2 n times
     t_g = min(times_g)
     print(f"\n(b) condition number of the stacked base regressor, {T}-sample Fourier trajectory ({K} harmonics, "
           f"{n_par} coefficients; W is {T * m.nv} x {base.n_base}); kappa = {kappa:.3g}")
@@ -150,10 +155,12 @@ def bench_condition_number(m, repeats):
           f"(runs: {', '.join(f'{x * 1e3:.0f}' for x in times_v)})")
     print(f"  value + analytic gradient                               {t_g * 1e3:9.1f} ms   "
           f"(runs: {', '.join(f'{x * 1e3:.0f}' for x in times_g)})")
+    t_svd = best_of(lambda: value_and_grad_svd(), repeat=2)
+    print(f"  same, method='svd' (exact SVD of W instead of the Gram matrix)        {t_svd * 1e3:9.1f} ms")
     print(f"  central differences: one evaluation {t_eval_fd * 1e3:.0f} ms, the full gradient 2 x {n_par} "
           f"evaluations = {2 * n_par * t_eval_fd:.0f} s ({2 * n_par * t_eval_fd / t_g:.0f}x the analytic gradient)")
-    print(f"  agreement, analytic vs central differences (h = {h:g}) along {len(dirs)} directions: relative "
-          f"difference {max(errs):.1e} at most")
+    print(f"  agreement, analytic gradient vs central differences (h = {h:g}, exact cost) along {len(dirs)} "
+          f"directions: relative difference {max(errs):.1e} at most")
 
 
 def bench_identification(m, pm):

@@ -254,6 +254,8 @@ def test_condition_number_value():
     assert abs(float(c) - np.linalg.cond(W / np.linalg.norm(W, axis=0))) < 1e-9 * float(c)
     c0 = tc.regressor_condition_number(m, q, qd, qdd, base=base, scaling="none")
     assert abs(float(c0) - np.linalg.cond(W)) < 1e-9 * float(c0)
+    c1 = tc.regressor_condition_number(m, q, qd, qdd, base=base, method="svd")
+    assert abs(float(c1) - float(c)) < 1e-11 * float(c)
     s = tc.regressor_condition_number(m, q, qd, qdd, base=base, smooth=True, temperature=0.05)
     assert math.log(float(c)) <= float(s) <= math.log(float(c)) + 2 * 0.05 * math.log(base.n_base) + 1e-12
     # batch of trajectories: dim -2 is the sample axis
@@ -263,12 +265,13 @@ def test_condition_number_value():
 
 
 @pytest.mark.parametrize("smooth", [False, True])
-def test_condition_number_gradcheck(smooth):
+@pytest.mark.parametrize("method", ["gram", "svd"])
+def test_condition_number_gradcheck(smooth, method):
     m = _small_arm()
     base = tc.base_parameters(m)
     q, qd, qdd = random_states(m, 8, seed=11)
     x = [t.clone().requires_grad_() for t in (q, qd, qdd)]
-    f = lambda a, b, c: tc.regressor_condition_number(m, a, b, c, base=base, smooth=smooth)
+    f = lambda a, b, c: tc.regressor_condition_number(m, a, b, c, base=base, smooth=smooth, method=method)
     assert torch.autograd.gradcheck(f, x, eps=1e-6, atol=1e-7, rtol=1e-5)
     # and the analytic backward equals the autograd twin on a floating-base tree
     m2 = OTHERS["tree_floating"]
@@ -322,6 +325,8 @@ def test_condition_number_bad_input():
     q, qd, qdd = random_states(m, 30, seed=13)
     with pytest.raises(ValueError, match="scaling"):
         tc.regressor_condition_number(m, q, qd, qdd, scaling="columns")
+    with pytest.raises(ValueError, match="method"):
+        tc.regressor_condition_number(m, q, qd, qdd, method="qr")
 
 
 # ---- physically consistent fitting -------------------------------------------------------------------

@@ -215,7 +215,8 @@ class _Gram(torch.autograd.Function):
 
 def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BaseParameters] = None,
                                kind: str = "torque", scaling: Union[str, torch.Tensor] = "unit",
-                               smooth: bool = False, temperature: float = 0.05, gravity=None) -> torch.Tensor:
+                               smooth: bool = False, temperature: float = 0.05, method: str = "gram",
+                               gravity=None) -> torch.Tensor:
     """Condition number of the stacked base regressor of trajectories: the persistent-excitation cost.
 
     ``q`` ``(*batch, T, nq)``, ``qd``, ``qdd`` ``(*batch, T, nv)``: dim -2 indexes the T samples of one trajectory,
@@ -233,10 +234,11 @@ def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BasePara
     singular values at ``temperature`` t: ``t logsumexp(log s / t) + t logsumexp(-log s / t)``, between
     ``log(s_max / s_min)`` and that plus ``2 t log n_base``.
 
-    The singular values are computed as the square roots of the eigenvalues of the column-scaled Gram matrix
-    ``W^T W`` (n_base x n_base: one pass over the tall W; relative rounding about ``kappa^2 eps``), or by
-    ``torch.linalg.svdvals`` of W itself when that would exceed about 1e-8 (kappa above about 7e3 in float64,
-    always in float32).
+    ``method="gram"`` (default) computes the singular values as the square roots of the eigenvalues of the
+    column-scaled Gram matrix ``W^T W`` (n_base x n_base: one pass over the tall W, relative rounding about
+    ``kappa^2 eps``), falling back to ``torch.linalg.svdvals`` of W itself where that would exceed about 1e-8
+    (kappa above about 7e3 in float64, always in float32); ``method="svd"`` always takes the SVD of W (exact
+    to rounding, about twice the time, far more for the gradient).
 
     Differentiable w.r.t. ``q``, ``qd``, ``qdd`` (and so trajectory parameters): the regressor's derivatives
     come from the link-state Jacobians (Eq. 27) through :class:`torch_cmtm.autograd.RegressorFn`, the
@@ -258,10 +260,13 @@ def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BasePara
     # the squared singular values are the eigenvalues of the n_base x n_base Gram matrix, column-scaled there:
     # one pass over the tall matrix (and one in the backward); exact SVD of W itself when the Gram matrix is
     # too ill-conditioned for its eigenvalues to carry the small singular values
-    Gm = _Gram.apply(A)
+    if method not in ("gram", "svd"):
+        raise ValueError(f"{who}: method must be 'gram' or 'svd', got {method!r}")
+    Gm = _Gram.apply(A) if method == "gram" else None
     if isinstance(scaling, str):
         if scaling == "unit":
-            c = Gm.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(A.dtype).tiny).rsqrt()
+            sq = Gm.diagonal(dim1=-2, dim2=-1) if Gm is not None else A.square().sum(-2)
+            c = sq.clamp_min(torch.finfo(A.dtype).tiny).rsqrt()
         elif scaling == "none":
             c = None
         else:
@@ -270,10 +275,13 @@ def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BasePara
         c = torch.as_tensor(scaling, dtype=A.dtype, device=A.device)
         if c.shape != (base.n_base,):
             raise ValueError(f"{who}: a scaling tensor must have shape (n_base,) = ({base.n_base},), got {tuple(c.shape)}")
-    if c is not None:
-        Gm = Gm * c[..., :, None] * c[..., None, :]
-    lam = torch.linalg.eigvalsh(Gm).flip(-1)  # descending
-    if bool((lam[..., -1] <= 1e8 * torch.finfo(A.dtype).eps * lam[..., 0]).any()):
+    exact = Gm is None
+    if not exact:
+        if c is not None:
+            Gm = Gm * c[..., :, None] * c[..., None, :]
+        lam = torch.linalg.eigvalsh(Gm).flip(-1)  # descending
+        exact = bool((lam[..., -1] <= 1e8 * torch.finfo(A.dtype).eps * lam[..., 0]).any())
+    if exact:
         s = torch.linalg.svdvals(A if c is None else A * c[..., None, :])
     else:
         s = lam.sqrt()
