@@ -27,7 +27,6 @@ noise added, are the measurements. The model we identify with is the unperturbed
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import re
 import time
@@ -220,7 +219,8 @@ def run(args) -> dict:
     base = tc.base_parameters(model)
     beta_true = base.beta(tc.inertial_parameters(true_model))
     beta_cad = base.beta(tc.inertial_parameters(model))
-    print(f"Panda (fixed base, {model.nv} joints, {model.nb} bodies): {base.n_base} base parameters of {10 * model.nb}; "
+    print(f"Panda (fixed base, {model.nv} joints, {model.nb} bodies): {base.n_base} base parameters of "
+          f"{10 * model.nb}; "
           f"CAD vs real robot: base parameters differ by {float((beta_cad - beta_true).norm() / beta_true.norm()):.1%}")
 
     # MuJoCo's torques of the real robot against torch_cmtm's inverse dynamics of the perturbed URDF
@@ -253,7 +253,8 @@ def run(args) -> dict:
         lim = limits_used(model, robot, e)
         viol[name] = lim
         print(f"  {name:13s} on 2001 samples, the real robot: min distance to a position limit "
-              f"{lim['position']:.3f} rad, max |qd| / limit {lim['velocity']:.3f}, max |tau| / limit {lim['torque']:.3f}")
+              f"{lim['position']:.3f} rad, max |qd| / limit {lim['velocity']:.3f}, "
+              f"max |tau| / limit {lim['torque']:.3f}")
 
     rng = np.random.default_rng(args.seed + 2)
     data = {"non-optimised": measure(robot, initial, args.data_samples, rng),

@@ -100,7 +100,8 @@ def test_base_parameters_rank_and_reconstruction(name, kind):
     assert rel_err(bp.reduce(Y) @ bp.beta(phi), torch.einsum("...bk,bk->...", Y, phi)) < 1e-12
     assert bp.n_base == svd_rank(Y.flatten(-2).reshape(-1, m.nb * 10))
     # a clear gap between the kept and the dropped pivots
-    assert float(bp.r_diag[bp.n_base - 1]) > 1e-4 and float(torch.cat((bp.r_diag[bp.n_base:], torch.zeros(1))).max()) < 1e-12
+    dropped = torch.cat((bp.r_diag[bp.n_base:], torch.zeros(1)))
+    assert float(bp.r_diag[bp.n_base - 1]) > 1e-4 and float(dropped.max()) < 1e-12
 
 
 @pytest.mark.parametrize("name", ["panda", "talos", "g1"])
@@ -259,9 +260,11 @@ def test_condition_number_value():
     s = tc.regressor_condition_number(m, q, qd, qdd, base=base, smooth=True, temperature=0.05)
     assert math.log(float(c)) <= float(s) <= math.log(float(c)) + 2 * 0.05 * math.log(base.n_base) + 1e-12
     # batch of trajectories: dim -2 is the sample axis
-    cb = tc.regressor_condition_number(m, q.reshape(2, 30, -1), qd.reshape(2, 30, -1), qdd.reshape(2, 30, -1), base=base)
+    two = lambda x: x.reshape(2, 30, -1)
+    cb = tc.regressor_condition_number(m, two(q), two(qd), two(qdd), base=base)
     assert cb.shape == (2,)
-    assert abs(float(cb[1]) - float(tc.regressor_condition_number(m, q[30:], qd[30:], qdd[30:], base=base))) < 1e-9 * float(cb[1])
+    c30 = tc.regressor_condition_number(m, q[30:], qd[30:], qdd[30:], base=base)
+    assert abs(float(cb[1]) - float(c30)) < 1e-9 * float(cb[1])
 
 
 @pytest.mark.parametrize("smooth", [False, True])

@@ -64,7 +64,8 @@ def test_regressor_times_parameters_is_dynamics(model, backend):
         assert rel_err(torch.einsum("...sbk,bk->...s", Yex, phi), tc.external_wrench(model, q, qd, qdd)) < RTOL
         g = torch.tensor([0.3, -1.0, -7.0], dtype=torch.float64)
         Yg = tc.joint_torque_regressor(model, q, qd, qdd, gravity=g)
-        assert rel_err(torch.einsum("...vbk,bk->...v", Yg, phi), tc.inverse_dynamics(model, q, qd, qdd, gravity=g)) < RTOL
+        tau_g = tc.inverse_dynamics(model, q, qd, qdd, gravity=g)
+        assert rel_err(torch.einsum("...vbk,bk->...v", Yg, phi), tau_g) < RTOL
     finally:
         tc.set_backend(old)
 
@@ -336,10 +337,12 @@ def test_portable_and_avx2_builds_agree():
     import sys
     import tempfile
     code = ("import sys, torch, torch_cmtm as tc; from torch_cmtm import _cpp; from oracles import load_pair, "
-            "random_state; m, _ = load_pair('talos'); q, qd, qdd = (torch.tensor(x) for x in random_state(m, 4, seed=1)); "
+            "random_state; m, _ = load_pair('talos'); "
+            "q, qd, qdd = (torch.tensor(x) for x in random_state(m, 4, seed=1)); "
             "x = q.clone().requires_grad_(); Y = tc.joint_torque_regressor(m, x, qd, qdd); "
             "(Y * torch.arange(Y.numel(), dtype=Y.dtype).reshape(Y.shape).sin()).sum().backward(); "
-            "torch.save((_cpp.variant(), Y.detach(), x.grad, tc.external_wrench_regressor(m, q, qd, qdd)), sys.argv[1])")
+            "torch.save((_cpp.variant(), Y.detach(), x.grad, tc.external_wrench_regressor(m, q, qd, qdd)), "
+            "sys.argv[1])")
     env0 = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests"),
                                                        os.environ.get("PYTHONPATH", "")]))
     with tempfile.TemporaryDirectory() as d:

@@ -334,9 +334,9 @@ class Model:
         Any finite ``phi`` is accepted; :func:`torch_cmtm.physical_consistency` says which bodies are not
         physically consistent.
 
-        >>> import torch_cmtm as tc
+        >>> import torch, torch_cmtm as tc
         >>> b = tc.ModelBuilder()
-        >>> _ = b.add_link("base").add_link("arm", mass=2.0, com=(0.0, 0.0, 0.1), inertia=[[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]])
+        >>> _ = b.add_link("base").add_link("arm", mass=2.0, com=(0.0, 0.0, 0.1), inertia=0.01 * torch.eye(3))
         >>> _ = b.add_joint("j", "revolute", "base", "arm", axis=(0, 1, 0))
         >>> model = b.build()
         >>> phi = tc.inertial_parameters(model)

@@ -18,13 +18,13 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import List, Optional, Union
+from typing import Optional, Union
 
 import torch
 
 from ..model import Model
 from .base_parameters import BaseParameters, base_parameters
-from .regressor import REGRESSOR_KINDS, regressor
+from .regressor import regressor
 
 __all__ = ["IdentificationError", "IdentificationResult", "identify_base_parameters", "regressor_condition_number"]
 
@@ -274,7 +274,8 @@ def regressor_condition_number(model: Model, q, qd, qdd, base: Optional[BasePara
     else:
         c = torch.as_tensor(scaling, dtype=A.dtype, device=A.device)
         if c.shape != (base.n_base,):
-            raise ValueError(f"{who}: a scaling tensor must have shape (n_base,) = ({base.n_base},), got {tuple(c.shape)}")
+            raise ValueError(f"{who}: a scaling tensor must have shape (n_base,) = ({base.n_base},), "
+                             f"got {tuple(c.shape)}")
     exact = Gm is None
     if not exact:
         if c is not None:

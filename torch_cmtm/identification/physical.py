@@ -104,9 +104,10 @@ class LogCholeskyParameters(nn.Module):
             raise ValueError(f"LogCholeskyParameters: phi0 must be (*batch, nb, 10), got {tuple(phi0.shape)}")
         phi0 = phi0.detach().to(torch.float64 if not phi0.dtype.is_floating_point else phi0.dtype)
         self.theta = nn.Parameter(log_cholesky_from_parameters(_nearest_consistent(phi0)))
-        fixed = torch.zeros(phi0.shape[-2], dtype=torch.bool) if fixed is None else torch.as_tensor(fixed, dtype=torch.bool)
+        nb = phi0.shape[-2]
+        fixed = torch.zeros(nb, dtype=torch.bool) if fixed is None else torch.as_tensor(fixed, dtype=torch.bool)
         if fixed.shape != (phi0.shape[-2],):
-            raise ValueError(f"LogCholeskyParameters: fixed must be (nb,) = ({phi0.shape[-2]},), got {tuple(fixed.shape)}")
+            raise ValueError(f"LogCholeskyParameters: fixed must be (nb,) = ({nb},), got {tuple(fixed.shape)}")
         self.register_buffer("fixed", fixed.to(phi0.device))
         self.register_buffer("phi_fixed", phi0.clone())
 
