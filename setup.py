@@ -81,6 +81,8 @@ setup(
         "mujoco",
         "tqdm",
         "matplotlib",
+        "scipy",
+        "threadpoolctl",
     ],
     extras_require={"test": ["pytest", "pin", "example-robot-data", "gymnasium", "pytorch-kinematics"]},
     ext_modules=ext_modules,

@@ -3,7 +3,7 @@ transformation matrix (CMTM) of Ayusawa & Yoshida.
 
 The top-level namespace holds the models, loaders, kinematics and dynamics functions, their analytic
 Jacobians and the switches; the subpackages ``costs``, ``optim``, ``trajectory``, ``spatial``,
-``so3``, ``loaders`` and ``algorithms`` are attributes of it after ``import torch_cmtm``. Conventions
+``so3``, ``loaders``, ``identification`` and ``algorithms`` are attributes of it after ``import torch_cmtm``. Conventions
 (spatial vectors, frames, joint coordinates, tangent perturbations): the conventions page of the
 documentation (docs/conventions.md).
 """
@@ -18,7 +18,11 @@ from .jacobians import (center_of_mass_jacobians, external_wrench_jacobians, inv
                         link_jacobian, link_state_jacobians, zmp_jacobians)
 from ._cpp import ExtensionWarning
 from ._config import config, show_config
-from . import algorithms, costs, loaders, optim, trajectory
+from . import algorithms, costs, identification, loaders, optim, trajectory
+from .identification import (BaseParameters, IdentificationError, IdentificationResult, LogCholeskyParameters,
+                             base_parameters, external_wrench_regressor, fit_inertial_parameters,
+                             identify_base_parameters, inertial_parameters, joint_torque_regressor,
+                             physical_consistency, regressor_condition_number)
 
 __version__ = "0.1.0"
 
@@ -33,9 +37,13 @@ __all__ = [
     # analytic Jacobians
     "inverse_dynamics_jacobians", "external_wrench_jacobians", "zmp_jacobians", "link_state_jacobians",
     "center_of_mass_jacobians", "link_jacobian",
+    # dynamic parameter identification
+    "inertial_parameters", "joint_torque_regressor", "external_wrench_regressor", "base_parameters",
+    "BaseParameters", "regressor_condition_number", "identify_base_parameters", "IdentificationResult",
+    "IdentificationError", "fit_inertial_parameters", "LogCholeskyParameters", "physical_consistency",
     # switches and diagnostics
     "set_backend", "get_backend", "use_backend", "set_gradient_mode", "get_gradient_mode", "gradient_mode",
     "ExtensionWarning", "config", "show_config",
     # subpackages
-    "so3", "spatial", "algorithms", "loaders", "costs", "optim", "trajectory",
+    "so3", "spatial", "algorithms", "loaders", "costs", "optim", "trajectory", "identification",
 ]

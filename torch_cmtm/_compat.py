@@ -10,6 +10,10 @@ Why they are needed:
 - The analytic backward refuses ``create_graph=True`` (double backward) but must accept the backward
   that ``torch.func.jacrev`` runs with grad mode on; :func:`in_functorch_transform` tells the two apart
   with ``torch._C._functorch.peek_interpreter_stack``.
+- Gradients with respect to a model's inertial parameters under ``torch.func.grad``/``jacrev`` need the
+  plain values behind the grad-tracking wrappers (the C++ kernels read raw numbers):
+  :func:`is_grad_tracking` and :func:`functorch_unwrap` call ``torch._C._functorch.is_gradtrackingtensor`` and
+  ``get_unwrapped``.
 - Cached tensors derived from a model attribute (the base acceleration ``[-g; 0]`` from
   ``model.gravity``) are rebuilt when the attribute is modified in place; :func:`tensor_version` reads
   ``Tensor._version``, the in-place modification counter autograd keeps.
@@ -21,7 +25,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["is_functorch_wrapped", "in_functorch_transform", "tensor_version"]
+__all__ = ["is_functorch_wrapped", "in_functorch_transform", "tensor_version", "is_grad_tracking",
+           "functorch_unwrap"]
 
 
 #: ``is_functorch_wrapped(t) -> bool``: whether ``t`` is a tensor wrapped by a ``torch.func`` transform (its
@@ -38,3 +43,14 @@ def in_functorch_transform() -> bool:
 def tensor_version(t: torch.Tensor) -> int:
     """The in-place modification counter of ``t`` (increases on every in-place operation)."""
     return int(t._version)
+
+
+def is_grad_tracking(t: torch.Tensor) -> bool:
+    """Whether ``t`` is wrapped by a ``torch.func`` gradient transform (``grad``, ``jacrev``, ``jacfwd``), as
+    opposed to a ``vmap`` batching wrapper."""
+    return bool(torch._C._functorch.is_gradtrackingtensor(t))
+
+
+def functorch_unwrap(t: torch.Tensor) -> torch.Tensor:
+    """The tensor one ``torch.func`` wrapper level below ``t``."""
+    return torch._C._functorch.get_unwrapped(t)

@@ -296,8 +296,8 @@ def rnea_fast(model, q, qd, qdd):
     if (not shape or shape[-1] != nv or nv != model.nq or nv == 0 or qd.shape != shape or qdd.shape != shape
             or qd.dtype is not dt or qdd.dtype is not dt or not (q.is_cpu and qd.is_cpu and qdd.is_cpu)):
         return None
-    if (q.requires_grad or qd.requires_grad or qdd.requires_grad) and torch.is_grad_enabled():
-        return None
+    if (q.requires_grad or qd.requires_grad or qdd.requires_grad or model.M.requires_grad) and torch.is_grad_enabled():
+        return None  # a gradient to record (w.r.t. the state, or the inertial parameters behind model.M)
     if in_functorch_transform():
         return None
     m = model

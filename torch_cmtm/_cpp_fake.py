@@ -94,3 +94,16 @@ def register() -> None:
     def _state_jacobians(ints, reals, Rr, pr, vp, ap, qd):
         N, nv = qd.shape
         return new(qd, N, Rr.shape[1], 3, 18, nv)
+
+    # csrc/regressor.cpp: Y (N, nv or 6, nb * 10) and the cotangents of its VJP
+    @reg("joint_torque_regressor")
+    def _joint_torque_regressor(ints, reals, q, qd, qdd, base_acc, nb):
+        return new(qd, qd.shape[0], qd.shape[1], 10 * nb)
+
+    @reg("external_wrench_regressor")
+    def _external_wrench_regressor(ints, reals, q, qd, qdd, base_acc, nb):
+        return new(qd, qd.shape[0], 6, 10 * nb)
+
+    @reg("regressor_vjp")
+    def _regressor_vjp(ints, reals, q, qd, qdd, base_acc, G, wrench):
+        return three(qd)

@@ -26,7 +26,8 @@ from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
 from .model import FREE, PLANAR, SPHERICAL, Model
 
-__all__ = ["KinematicsFn", "LinkKinematicsFn", "DynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
+__all__ = ["KinematicsFn", "LinkKinematicsFn", "DynamicsFn", "RegressorFn", "tangent_to_coordinate_grad",
+           "coordinate_jacobian"]
 
 
 _MAPPED = (SPHERICAL, FREE, PLANAR)  # joints whose coordinates are not their local tangent
@@ -214,4 +215,47 @@ class DynamicsFn(torch.autograd.Function):
             else:
                 bs, fr = BodyStates(*saved[:8]), Forces(None, saved[8])
             gq, gqd, gqdd = impl.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None
+
+
+class RegressorFn(torch.autograd.Function):
+    """(q, qd, qdd) -> the joint-torque or external-wrench regressor (``kind`` "torque" / "wrench"), with the
+    base acceleration ``[-g; 0]`` (not differentiated).
+
+    The regressor is a closed-form function of the body states (R, p world; v, dv body frame; see
+    :mod:`torch_cmtm.algorithms.regressor`): the backward maps the cotangent of Y to cotangents of the body
+    states (:func:`~torch_cmtm.algorithms.regressor.regressor_vjp`) and then applies the kinematics VJP of
+    Eqs. (25-27), the same as :class:`KinematicsFn`'s (the base acceleration carries gravity into the
+    accelerations). On the C++ path the forward and the backward are the kernels of csrc/regressor.cpp (the
+    backward recomputes the states); elsewhere the torch reference.
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, qd, qdd, model, base_acc, kind):
+        """The regressor (..., rows, nb, 10) of the states (no graph)."""
+        return _forward_impl().regressor_values(model, q, qd, qdd, base_acc, kind)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        """Saves the inputs only (the backward recomputes the states)."""
+        q, qd, qdd, model, base_acc, kind = inputs
+        ctx.model, ctx.kind = model, kind
+        ctx.save_for_backward(q, qd, qdd, base_acc)
+
+    @staticmethod
+    def backward(ctx, gY):
+        """Cotangents of (q, qd, qdd) from the cotangent of the regressor."""
+        _check_no_double_backward(gY)
+        q, qd, qdd, base_acc = ctx.saved_tensors
+        m = ctx.model
+        impl = _forward_impl()
+        if impl.regressor_vjp_ok(q, qd, qdd, gY):
+            gq, gqd, gqdd = impl._cppr.regressor_vjp(m, q, qd, qdd, base_acc, gY, ctx.kind)
+        else:
+            from .algorithms.regressor import regressor_vjp
+            bs = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=False)[0]
+            gR, gp, gv, ga = regressor_vjp(m, bs, gY, ctx.kind)
+            gq, gqd, gqdd = impl.fk_vjp(m, bs, qd, gR, gp, gv, ga)
         return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None

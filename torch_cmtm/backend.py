@@ -7,23 +7,31 @@ pure-autograd twin for gradients.
 - When a gradient is needed, the analytic :mod:`torch_cmtm.autograd` Functions are used
   (``set_gradient_mode("analytic")``, the default) or the very same torch recursions are differentiated
   by autograd (``set_gradient_mode("autograd")``: the twin, for tests and benchmarks).
+- Inertial parameters that require grad (``model.with_inertial_parameters(phi)``): every pass runs on the
+  model with detached inertias (the kernels see plain numbers); quantities linear in the parameters
+  (tau, F_ex, the mass matrix) add ``einsum(Y, phi - phi.detach())`` with the detached regressor Y, zero in
+  value and exactly their first-order dependence on phi; the centre of mass composes on the inertias by
+  autograd (a closed form, no recursion).
 """
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
 
 import torch
 
 from . import _cpp
 from . import _cpp_derivatives as _cppd
-from ._compat import is_functorch_wrapped
+from . import _cpp_regressor as _cppr
+from ._compat import functorch_unwrap, is_functorch_wrapped, is_grad_tracking
 from .algorithms import derivatives as der
 from .algorithms import dynamics as dyn
+from .algorithms import regressor as reg
 from .algorithms.kinematics import BodyStates, body_states, link_states
 
 __all__ = ["set_gradient_mode", "get_gradient_mode", "gradient_mode", "set_backend", "get_backend",
-           "use_backend", "uses_cpp"]
+           "use_backend", "uses_cpp", "inertia_requires_grad"]
 
 _GRAD_MODES = ("analytic", "autograd")
 _BACKENDS = ("auto", "torch", "cpp")
@@ -142,8 +150,81 @@ def _twin(*ts) -> bool:
     return _STATE.grad_mode == "autograd" and _needs_grad(*ts)
 
 
+# ---- inertial parameters with gradients ------------------------------------------------------------
+
+def inertia_requires_grad(m) -> bool:
+    """Whether the model's inertias carry a gradient (``model.with_inertial_parameters(phi)``, phi requiring
+    grad, with grad mode on)."""
+    return _wrapped(m.M) or (torch.is_grad_enabled() and m.M.requires_grad)
+
+
+def _plain_values(t: torch.Tensor) -> torch.Tensor:
+    """The values of ``t`` without autograd or torch.func grad-tracking wrappers (torch.func.grad / jacrev /
+    jacfwd over the inertial parameters); a vmap over them is refused."""
+    t = t.detach()
+    while _wrapped(t):
+        if not is_grad_tracking(t):
+            raise NotImplementedError("torch_cmtm: torch.func.vmap over a model's inertial parameters is not "
+                                      "supported (differentiate w.r.t. them with autograd, grad or jacrev)")
+        t = functorch_unwrap(t).detach()
+    return t
+
+
+def _split_inertia(m):
+    """``(md, dphi)``: the model with detached inertias (cached on ``m``) and ``phi - phi.detach()``, zero in
+    value and carrying the gradient of the parameters ``phi`` (nb, 10) behind ``m.M``."""
+    md = m._cached("detached_inertia", ("M",), lambda: m._with_inertia(_plain_values(m.M)))
+    phi = reg.parameters_from_inertia(m.M)
+    return md, phi - phi.detach()
+
+
+def _inertia_free(fn):
+    """``fn(m, ...)`` does not depend on the inertias' gradient: run it on the detached model."""
+    @functools.wraps(fn)
+    def wrapper(m, *args, **kwargs):
+        if inertia_requires_grad(m):
+            m = _split_inertia(m)[0]
+        return fn(m, *args, **kwargs)
+    return wrapper
+
+
+def _linear_in_inertia(term):
+    """``fn(m, q, ...)`` is linear in the inertial parameters phi, ``fn = Y phi`` with ``Y = term(md, q, ...)``
+    (..., nb, 10) its regressor: returns ``fn(md, ...) + einsum(Y, phi - phi.detach())``, the value with
+    detached inertias plus a zero-valued term carrying the exact gradient w.r.t. phi."""
+    def deco(fn):
+        @functools.wraps(fn)
+        def wrapper(m, *args):
+            if not inertia_requires_grad(m):
+                return fn(m, *args)
+            md, dphi = _split_inertia(m)
+            with torch.no_grad():
+                Y = term(md, *(a.detach() if isinstance(a, torch.Tensor) else a for a in args))
+            return fn(md, *args) + torch.einsum("...bk,bk->...", Y, dphi)
+        return wrapper
+    return deco
+
+
+def _torque_term(md, q, qd, qdd, base_acc):
+    return regressor_values(md, q, qd, qdd, base_acc, "torque")
+
+
+def _wrench_term(md, q, qd, qdd, base_acc):
+    return regressor_values(md, q, qd, qdd, base_acc, "wrench")
+
+
+def _mass_matrix_term(md, q):
+    """``dH_ij / dphi = Y(q, 0, e_j; g = 0)[i]``: the mass matrix is the torque of unit accelerations."""
+    nv = md.nv
+    eye = torch.eye(nv, dtype=q.dtype, device=q.device).expand(q.shape[:-1] + (nv, nv))
+    qe = q.unsqueeze(-2).expand(q.shape[:-1] + (nv, md.nq))
+    Y = regressor_values(md, qe, torch.zeros_like(eye), eye, _zero_acc(qe), "torque")  # (..., j, i, nb, 10)
+    return Y.transpose(-3, -4)
+
+
 # ---- primitives used by the autograd Functions ------------------------------------------------------
 
+@_inertia_free
 def forward_states(m, q, qd, qdd, base_acc, with_forces: bool):
     """Values of one forward pass (no autograd graph): body states and, if asked, forces."""
     if uses_cpp(q) and hasattr(_cpp, "forward"):
@@ -174,6 +255,7 @@ def dynamics_vjp(m, bs, fr, qd, g_tau, g_F):
     return der.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
 
 
+@_inertia_free
 def fk_vjp(m, bs, qd, gR, gp, gv, ga):
     if _cpp_der_ok(qd, bs.v, gR, gp, gv, ga):
         return _cppd.fk_vjp(m, bs, qd, gR, gp, gv, ga)
@@ -186,6 +268,7 @@ def dynamics_jacobians(m, bs, fr, qd):
     return der.dynamics_jacobians(m, bs, fr, qd)
 
 
+@_inertia_free
 def state_jacobians(m, bs, qd):
     if _cpp_der_ok(qd, bs.v):
         return _cppd.state_jacobians(m, bs, qd)
@@ -198,6 +281,7 @@ def _zero_acc(q):
     return q.new_zeros(q.shape[:-1] + (6,))
 
 
+@_inertia_free
 def body_kinematics(m, q, qd, qdd) -> BodyStates:
     """Body states with zero base acceleration, differentiable in the active gradient mode."""
     if _twin(q, qd, qdd):
@@ -208,6 +292,7 @@ def body_kinematics(m, q, qd, qdd) -> BodyStates:
     return forward_states(m, q, qd, qdd, _zero_acc(q), False)[0]
 
 
+@_inertia_free
 def link_kinematics(m, q, qd, qdd):
     """Link (R, p, v, a) with zero base acceleration, differentiable in the active gradient mode: on the C++
     path one Function whose backward is the recomputing link VJP kernel; otherwise the body states'
@@ -232,6 +317,7 @@ def _dynamics(m, q, qd, qdd, base_acc, which="both"):
     return out[0], out[1]
 
 
+@_linear_in_inertia(_torque_term)
 def rnea(m, q, qd, qdd, base_acc):
     if not _needs_grad(q, qd, qdd):
         if uses_cpp(q) and hasattr(_cpp, "rnea"):
@@ -242,6 +328,7 @@ def rnea(m, q, qd, qdd, base_acc):
     return _dynamics(m, q, qd, qdd, base_acc, "tau")[0]
 
 
+@_linear_in_inertia(_wrench_term)
 def external_wrench(m, q, qd, qdd, base_acc):
     if not _needs_grad(q, qd, qdd) and uses_cpp(q) and hasattr(_cpp, "external_wrench"):
         return _cpp.external_wrench(m, q, qd, qdd, base_acc)
@@ -249,12 +336,42 @@ def external_wrench(m, q, qd, qdd, base_acc):
 
 
 def center_of_mass(m, q, qd, qdd, with_vel, with_acc):
+    # closed form in the inertias on top of the states: autograd carries a gradient of theirs
     return dyn.com_from_states(m, body_kinematics(m, q, qd, qdd), with_vel, with_acc)
 
 
+@_linear_in_inertia(_mass_matrix_term)
 def mass_matrix(m, q):
     if not _needs_grad(q) and uses_cpp(q) and hasattr(_cpp, "mass_matrix"):
         return _cpp.mass_matrix(m, q)
     # dM/dq (rarely needed) is taken by autograd through the CRBA reference
     z = q.new_zeros(q.shape[:-1] + (m.nv,))
     return dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q)))
+
+
+# ---- regressors (algorithms/regressor.py, csrc/regressor.cpp) ---------------------------------------
+
+@_inertia_free
+def regressor_values(m, q, qd, qdd, base_acc, kind):
+    """The regressor of ``kind`` ("torque" or "wrench") without an autograd graph: the C++ kernel for CPU
+    tensors, else the torch reference."""
+    if uses_cpp(q) and _cppr.available():
+        return _cppr.regressor(m, q.detach(), qd.detach(), qdd.detach(), base_acc.detach(), kind)
+    with torch.no_grad():
+        return reg.regressor_from_states(m, body_states(m, q, qd, qdd, base_acc), kind)
+
+
+def regressor_vjp_ok(*ts) -> bool:
+    """The C++ regressor backward applies (CPU, no torch.func transform, kernels built)."""
+    return _cpp_der_ok(*ts) and uses_cpp(ts[0]) and _cppr.available()
+
+
+@_inertia_free
+def regressor(m, q, qd, qdd, base_acc, kind):
+    """The regressor of ``kind``, differentiable w.r.t. (q, qd, qdd) in the active gradient mode."""
+    if _twin(q, qd, qdd):
+        return reg.regressor_from_states(m, body_states(m, q, qd, qdd, base_acc), kind)
+    if _needs_grad(q, qd, qdd):
+        from .autograd import RegressorFn
+        return RegressorFn.apply(q, qd, qdd, m, base_acc, kind)
+    return regressor_values(m, q, qd, qdd, base_acc, kind)
