@@ -306,6 +306,17 @@ def test_parameter_gradient_equals_regressor():
     assert rel_err(a.grad, a2.grad) < 1e-13
 
 
+def test_parameter_gradient_of_one_state_call():
+    """A single-state call with no state gradient (the batch-1 fast path of inverse_dynamics) still carries
+    the gradient w.r.t. phi when the inertias require grad."""
+    m, q, qd, qdd, phi = _phi_case("panda")
+    p = phi.clone().requires_grad_()
+    tau = tc.inverse_dynamics(m.with_inertial_parameters(p), q[0], qd[0], qdd[0])
+    assert tau.requires_grad
+    tau.sum().backward()
+    assert rel_err(p.grad, tc.joint_torque_regressor(m, q[0], qd[0], qdd[0]).sum(0)) < 1e-13
+
+
 def test_jacobians_wrt_parameters():
     """The Jacobian functions are linear in phi too: their gradients w.r.t. phi (through the torch reference)."""
     m, q, qd, qdd, phi = _phi_case("tree1")
