@@ -5,31 +5,36 @@ The plant is MuJoCo: example-robot-data's ``panda_collision.urdf`` read by MuJoC
 locked, visual meshes removed, the collision primitives kept as MuJoCo geoms, the inertials untouched),
 torque actuators limited to the URDF efforts, 1 kHz physics. Its rigid-body dynamics equal torch_cmtm's
 model of the same URDF to ~1e-13 (checked in the tests). The hand tracks a target that circles in front
-of the robot and jumps twice; a sphere obstacle stands next to the path; external forces push the arm
-(MuJoCo ``xfrc_applied``) during the run.
+of the robot and jumps twice (the second circle lies behind a sphere obstacle); external forces push the
+hand (MuJoCo ``xfrc_applied``) three times during the run.
 
-Controller (``MPCPlanner``): every ``1 / --replan-hz`` s (50 Hz) a degree-5 B-spline of the seven joints
-over a 0.5 s horizon is re-optimised from the measured state: its first three control points are solved
-from the measured ``q``, ``qd`` and the previous plan's ``qdd`` at that instant, so position, velocity
-and acceleration are continuous at the start; the remaining control points are warm-started from the
-previous plan (least-squares shift) and improved by a fixed budget of L-BFGS iterations (real-time
-iteration) on costs and constraints from :mod:`torch_cmtm.costs` evaluated on 11 samples in one
-:class:`~torch_cmtm.costs.Context`: hand tracking of the reference over the horizon, ``Smoothness``,
-a posture term, and as penalties ``TorqueLimit`` (inverse dynamics, Eq. 36; 85 % of the URDF effort, the
-rest left to the feedback), ``JointVelocityLimit``, ``JointPositionLimit`` and ``ObstacleDistance``
-(spheres filling the arm's collision capsules). At 1 kHz the actuators get the plan's inverse-dynamics
-feed-forward (one batched ``inverse_dynamics`` call per re-plan) plus a joint PD, clipped to the limits.
+Controller (:class:`MPCPlanner`): every ``1 / --replan-hz`` s (50 Hz, simulated time) a degree-5
+B-spline of the seven joints over a 0.5 s horizon is re-optimised from the measured state. Its first three
+control points are solved from the measured ``q``, ``qd`` and the previous plan's ``qdd`` at that instant,
+so position, velocity and acceleration are continuous at the start; the others are warm-started from the
+previous plan (least-squares shift) and improved by two damped Gauss-Newton steps (:class:`GaussNewton`, a
+real-time iteration). The problem is built from :mod:`torch_cmtm.costs` terms on 11 samples in one
+:class:`~torch_cmtm.costs.Context`: tracking of the target as predicted at that instant (its current
+circle: the controller does not know when it will jump), ``Smoothness``, a posture term, and, as
+penalties, ``TorqueLimit`` (inverse dynamics, Eq. 36; 75 % of the URDF effort, the rest left to the
+feedback), ``JointVelocityLimit`` (90 %), ``JointPositionLimit`` and ``ObstacleDistance`` (spheres filling
+the arm's collision capsules, 3 cm margin). The Gauss-Newton Jacobians come from the library's analytic
+Jacobians: :func:`torch_cmtm.link_jacobian` for the hand and the collision spheres,
+:func:`torch_cmtm.inverse_dynamics_jacobians` for the torques (Eq. 38). At 1 kHz the actuators get the
+plan's inverse-dynamics feed-forward (one batched ``inverse_dynamics`` call per re-plan) plus a joint PD,
+clipped to the limits. ``--solver lbfgs`` replaces the Gauss-Newton steps by L-BFGS iterations on the
+analytic gradient (the library's backward), for comparison.
 
-Baseline (``--baseline``, default on): the same costs solved once at t = 0 over the whole run (the
-reference is known in advance, as the controller's preview is), then tracked open loop by the same
-feed-forward + PD, without re-planning. Both runs see the same pushes.
+Baseline (unless ``--no-baseline``): the same costs solved once at t = 0 over the whole run by
+:func:`torch_cmtm.optim.penalty_method`, the whole target motion (jumps included) known in advance, then
+tracked by the same feed-forward + PD without re-planning. Both runs see the same pushes.
 
     python examples/mpc.py --out mpc.npz --fig-dir figs
 
-Solve times are wall-clock times of each re-plan on one thread; the simulation charges them no simulated
-time (the plan computed from the state at t is applied from t), so "real time" means the median solve
-fits the 20 ms re-planning period, as reported. The reference is known over the horizon (preview), the
-pushes are not.
+Solve times are measured per re-plan on one thread, as wall-clock and as thread CPU time (on a shared
+machine the wall-clock time includes waiting for a core); the simulation charges them no simulated time
+(the plan computed from the state at t is applied from t). Real time means the median solve fits the
+20 ms re-planning period.
 """
 from __future__ import annotations
 
@@ -54,8 +59,8 @@ DT = 1e-3                                  # physics and control period [s]
 HORIZON, N_CTRL, DEGREE, N_SAMPLES = 0.5, 9, 5, 11
 KP = np.array([200.0, 200.0, 200.0, 200.0, 40.0, 40.0, 15.0])   # joint PD [Nm/rad], [Nm s/rad]
 KD = np.array([20.0, 20.0, 20.0, 20.0, 4.0, 4.0, 1.5])
-TAU_MARGIN = 0.15                          # the plan keeps 15 % of each effort limit for the PD
-VEL_MARGIN = 0.05
+TAU_MARGIN = 0.25                          # the plan keeps 25 % of each effort limit for the PD
+VEL_MARGIN = 0.10
 POS_MARGIN = 0.05                          # rad inside the joint range
 CLEARANCE = 0.03                           # m between collision spheres and the obstacle, in the plan
 OBSTACLE_CENTER, OBSTACLE_RADIUS = (0.42, 0.22, 0.34), 0.07
@@ -66,7 +71,7 @@ CENTERS = ((0.0, (0.50, -0.05, 0.45)), (1.5, (0.42, 0.36, 0.36)), (3.0, (0.52, -
 PUSHES = ((0.8, 0.1, (0.0, 40.0, 0.0)), (2.3, 0.1, (0.0, -40.0, -30.0)), (3.8, 0.1, (-30.0, 30.0, 0.0)))
 # weights: tracking [1/m^2], accelerations, posture; penalties on residuals scaled so that 1 = 1 % of a
 # limit / 1 cm / 0.01 rad
-W_TRACK, W_ACC, W_POSTURE, W_PENALTY = 1e3, 1e-6, 1e-4, 1.0
+W_TRACK, W_ACC, W_POSTURE, W_PENALTY = 1e3, 1e-6, 1e-4, 10.0
 SCALES = dict(tau=0.01, vel=0.01, pos=0.01, clear=0.01)
 
 
@@ -203,7 +208,7 @@ class GaussNewton:
     # spheres within NEAR_CLEAR of their margin (residual units: cm)
     NEAR_CLEAR = 10.0
 
-    def __init__(self, problem: "PlanProblem", B, n_fixed: int = 3, damping: float = 1e-4):
+    def __init__(self, problem: "PlanProblem", B, n_fixed: int = 3, damping: float = 1e-2):
         self.p, self.B, self.n_fixed, self.damping = problem, B, n_fixed, damping
         self.lam = damping
         m = problem.model
@@ -236,7 +241,8 @@ class GaussNewton:
         wt = math.sqrt(W_TRACK / T)
         r = torch.cat([wt * (ctx.point(EE_LINK) - target).reshape(-1), self.p.smooth.residual(ctx),
                        self.p.posture.residual(ctx)])
-        merit = float(r @ r) + W_PENALTY * sum(float(torch.relu(g.detach()).square().sum()) for g in cons.values())
+        merit = float(r.detach() @ r.detach()) + W_PENALTY * sum(float(torch.relu(g.detach()).square().sum())
+                                                                for g in cons.values())
         if not with_jacobian:
             return merit, None
         Jee = tc.link_jacobian(m, q, EE_LINK, frame="world")[:, :3]  # (T, 3, nv)
@@ -333,7 +339,7 @@ class GaussNewton:
     def step(self, start: torch.Tensor, free: torch.Tensor, target: torch.Tensor, iters: int = 2):
         """``iters`` damped Gauss-Newton steps on the free control points ``(n_f, nv)``, each kept only if it
         lowers the merit (otherwise the damping grows tenfold and the step is retried, at most four times;
-        it shrinks fivefold after a kept step and carries over to the next call).
+        it shrinks fivefold after a kept step).
         Returns the free control points, the merit and the number of merit evaluations."""
         lam = self.lam
         merit, lin = self.evaluate(torch.cat((start, free), 0), target, True)
@@ -413,6 +419,7 @@ class MPCPlanner:
         self._first = False
         target = torch.as_tensor(target, dtype=q.dtype)
         if self.solver == "gauss-newton":
+            self.gn.lam = self.gn.damping  # each re-plan starts from the nominal damping
             with torch.no_grad():
                 free, _, _ = self.gn.step(start, self.free.detach(), target, self.iters)
                 self.free.copy_(free)
@@ -476,16 +483,17 @@ def simulate(mj, ids, model: tc.Model, duration: float, mode: str, replan_hz: fl
     L["t"] = np.arange(n) * DT
     L["push"] = np.zeros((n, 3))
     L["contacts"] = np.zeros(n, dtype=np.int64)
-    solve_times, replan_t = [], []
+    solve_times, solve_cpu, replan_t = [], [], []
     period = 1.0 / replan_hz
     every = int(round(period / DT))
     if mode == "mpc":
         planner = MPCPlanner(model, q_home, period, iters=iters, solver=solver)
         qdd_prev = torch.zeros(model.nq, dtype=D)
     else:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         sp, res = open_loop_plan(model, q_home, duration)
         solve_times.append(time.perf_counter() - t0)
+        solve_cpu.append(time.thread_time() - c0)
         replan_t.append(0.0)
         with torch.no_grad():
             q_p, qd_p, qdd_p = sp(torch.as_tensor(L["t"], dtype=D), 2)
@@ -504,9 +512,10 @@ def simulate(mj, ids, model: tc.Model, duration: float, mode: str, replan_hz: fl
                 if k > 0:  # acceleration continuity: the previous plan's qdd now
                     qdd_prev = planner.plan_state(period)[2]
                 target = reference(t + planner.t.numpy(), now=t)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 table = [x.numpy() for x in planner.replan(tq, tqd, qdd_prev, target)]
                 solve_times.append(time.perf_counter() - t0)
+                solve_cpu.append(time.thread_time() - c0)
                 replan_t.append(t)
         else:
             j = k
@@ -525,6 +534,7 @@ def simulate(mj, ids, model: tc.Model, duration: float, mode: str, replan_hz: fl
         L["contacts"][k] = sum(1 for c in range(d.ncon) if ids["obstacle"] in (d.contact[c].geom1,
                                                                                 d.contact[c].geom2))
     L["solve_time"] = np.asarray(solve_times)
+    L["solve_cpu"] = np.asarray(solve_cpu)
     L["replan_t"] = np.asarray(replan_t)
     return L
 
@@ -568,6 +578,8 @@ def report(model: tc.Model, mj, ids, L: dict, period: float, jump_window: float 
         "re-plans per second": float(len(st) / (L["t"][-1] + DT)) if len(st) > 1 else 0.0,
         "median solve [ms]": 1e3 * float(np.median(st)),
         "worst solve [ms]": 1e3 * float(st.max()),
+        "median solve, CPU time [ms]": 1e3 * float(np.median(L["solve_cpu"])),
+        "worst solve, CPU time [ms]": 1e3 * float(L["solve_cpu"].max()),
         "_err": err, "_ee": ee,
     }
 
@@ -602,18 +614,17 @@ def save_figures(fig_dir, runs: dict, model: tc.Model):
     fig.suptitle("Panda in MuJoCo: receding-horizon control vs the open-loop plan (dotted: target jumps)")
     fig.tight_layout(); fig.savefig(os.path.join(fig_dir, "tracking.png"), dpi=110); plt.close(fig)
 
-    fig = plt.figure(figsize=(6, 5))
-    ax = fig.add_subplot(projection="3d")
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.6))
     ref = reference(L0["t"])
-    ax.plot(*ref.T, color="0.5", lw=1, label="target")
-    for name, (L, R) in runs.items():
-        ax.plot(*R["_ee"].T, lw=1.2, label=name)
-    u, v = np.mgrid[0:2 * np.pi:20j, 0:np.pi:10j]
     c = np.asarray(OBSTACLE_CENTER)
-    ax.plot_surface(c[0] + OBSTACLE_RADIUS * np.cos(u) * np.sin(v), c[1] + OBSTACLE_RADIUS * np.sin(u) * np.sin(v),
-                    c[2] + OBSTACLE_RADIUS * np.cos(v), color="C3", alpha=0.4)
-    ax.set_xlabel("x"); ax.set_ylabel("y"); ax.set_zlabel("z"); ax.legend(fontsize=8)
-    ax.set_title("hand paths")
+    for ax, (i, j), lab in zip(axs, ((1, 2), (1, 0)), (("y [m]", "z [m]"), ("y [m]", "x [m]"))):
+        ax.plot(ref[:, i], ref[:, j], color="0.6", lw=1, label="target")
+        for name, (L, R) in runs.items():
+            ax.plot(R["_ee"][:, i], R["_ee"][:, j], lw=1.2, label=name)
+        ax.add_patch(plt.Circle((c[i], c[j]), OBSTACLE_RADIUS, color="C3", alpha=0.4, label="obstacle"))
+        ax.set_aspect("equal"); ax.set_xlabel(lab[0]); ax.set_ylabel(lab[1]); ax.grid(alpha=0.3)
+    axs[0].set_title("hand paths, seen from the front"); axs[1].set_title("seen from above")
+    axs[0].legend(fontsize=8)
     fig.tight_layout(); fig.savefig(os.path.join(fig_dir, "paths.png"), dpi=110); plt.close(fig)
 
 
@@ -647,15 +658,18 @@ def main(argv=None):
     print_table({k: v[1] for k, v in runs.items()})
     R = runs["mpc"][1]
     rt = R["median solve [ms]"] <= 1e3 / args.replan_hz
-    print(f"\nre-planning at {R['re-plans per second']:.0f} Hz (simulated); median solve {R['median solve [ms]']:.1f} ms, "
-          f"worst {R['worst solve [ms]']:.1f} ms on one thread: median {'fits' if rt else 'does NOT fit'} the "
-          f"{1e3 / args.replan_hz:.0f} ms period")
+    rt_cpu = R["median solve, CPU time [ms]"] <= 1e3 / args.replan_hz
+    print(f"\nre-planning at {R['re-plans per second']:.0f} Hz (simulated); per re-plan on one thread: median "
+          f"{R['median solve [ms]']:.1f} ms wall ({R['median solve, CPU time [ms]']:.1f} ms CPU), worst "
+          f"{R['worst solve [ms]']:.1f} ms wall ({R['worst solve, CPU time [ms]']:.1f} ms CPU); the median "
+          f"{'fits' if rt else 'does NOT fit'} the {1e3 / args.replan_hz:.0f} ms period in wall time, "
+          f"{'fits' if rt_cpu else 'does NOT fit'} it in CPU time")
     if args.out:
         out = {}
         for mode, (L, Rm) in runs.items():
             pre = "" if mode == "mpc" else "open_loop_"
             for k in ("t", "q", "qd", "tau", "tau_cmd", "tau_ff", "q_plan", "push", "contacts", "solve_time",
-                      "replan_t"):
+                      "solve_cpu", "replan_t"):
                 out[pre + k] = L[k]
             out[pre + "target"] = reference(L["t"])
             out[pre + "ee"] = Rm["_ee"]
