@@ -468,9 +468,9 @@ def open_loop_plan(model: tc.Model, q_home: torch.Tensor, duration: float, knot_
 
 # ------------------------------------------------------------------------------------------------------
 def simulate(mj, ids, model: tc.Model, duration: float, mode: str, replan_hz: float = 50.0, pushes=PUSHES,
-             iters: int = 2, solver: str = "gauss-newton", log=print):
-    """One run: ``mode`` "mpc" (re-plan at ``replan_hz``) or "open_loop" (the whole-run plan, tracked).
-    Returns the log (numpy arrays)."""
+             iters: int = 2, solver: str = "gauss-newton", log=print, plan_cache: dict = None):
+    """One run: ``mode`` "mpc" (re-plan at ``replan_hz``) or "open_loop" (the whole-run plan, tracked;
+    ``plan_cache``, a dict, keeps that plan for the next open-loop run). Returns the log (numpy arrays)."""
     import mujoco
     d = mujoco.MjData(mj)
     D = model.dtype
@@ -490,10 +490,14 @@ def simulate(mj, ids, model: tc.Model, duration: float, mode: str, replan_hz: fl
         planner = MPCPlanner(model, q_home, period, iters=iters, solver=solver)
         qdd_prev = torch.zeros(model.nq, dtype=D)
     else:
-        t0, c0 = time.perf_counter(), time.thread_time()
-        sp, res = open_loop_plan(model, q_home, duration)
-        solve_times.append(time.perf_counter() - t0)
-        solve_cpu.append(time.thread_time() - c0)
+        cache = {} if plan_cache is None else plan_cache
+        if cache.get("duration") != duration:
+            t0, c0 = time.perf_counter(), time.thread_time()
+            cache.update(duration=duration, plan=open_loop_plan(model, q_home, duration),
+                         wall=time.perf_counter() - t0, cpu=time.thread_time() - c0)
+        sp, res = cache["plan"]
+        solve_times.append(cache["wall"])
+        solve_cpu.append(cache["cpu"])
         replan_t.append(0.0)
         with torch.no_grad():
             q_p, qd_p, qdd_p = sp(torch.as_tensor(L["t"], dtype=D), 2)
@@ -568,8 +572,8 @@ def report(model: tc.Model, mj, ids, L: dict, period: float, jump_window: float 
         "median tracking error [mm]": 1e3 * float(np.median(err)),
         "95th pct tracking error [mm]": 1e3 * float(np.quantile(err, 0.95)),
         "worst tracking error [mm]": 1e3 * float(err.max()),
-        "median error away from jumps [mm]": 1e3 * float(np.median(err[steady])),
-        "worst error away from jumps [mm]": 1e3 * float(err[steady].max()),
+        "median error away from jumps [mm]": 1e3 * float(np.median(err[steady])) if steady.any() else math.nan,
+        "worst error away from jumps [mm]": 1e3 * float(err[steady].max()) if steady.any() else math.nan,
         "smallest torque margin [% of limit]": 100 * float((1 - np.abs(L["tau"]) / lim).min()),
         "saturated steps [%]": 100 * float((np.abs(L["tau_cmd"]) > lim).any(-1).mean()),
         "worst |qd| / limit": float((np.abs(L["qd"]) / model.velocity_limit.numpy()).max()),
@@ -636,7 +640,8 @@ def main(argv=None):
                     help="re-planning solver: Gauss-Newton on the analytic Jacobians, or L-BFGS on the analytic gradient")
     ap.add_argument("--iters", type=int, default=None,
                     help="iterations per re-plan (default: 2 Gauss-Newton steps, 6 L-BFGS iterations)")
-    ap.add_argument("--no-push", action="store_true", help="run without the pushes")
+    ap.add_argument("--pushes", default="with", choices=("with", "without", "both"),
+                    help="run with the pushes, without them, or both (the comparison in the README)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the open-loop baseline")
     ap.add_argument("--out", default=None, help="save the MuJoCo log of the MPC run (and the baseline's) here")
     ap.add_argument("--fig-dir", default=None)
@@ -645,18 +650,22 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     model = ps.load_panda()
     mj, ids = mujoco_model()
-    pushes = () if args.no_push else PUSHES
+    scenarios = {"with": [True], "without": [False], "both": [True, False]}[args.pushes]
     modes = ["mpc"] + ([] if args.no_baseline else ["open_loop"])
-    runs = {}
-    for mode in modes:
-        print(f"running {mode} ({args.duration} s simulated{', pushes' if pushes else ''})", flush=True)
-        t0 = time.perf_counter()
-        iters = args.iters if args.iters is not None else (2 if args.solver == "gauss-newton" else 6)
-        L = simulate(mj, ids, model, args.duration, mode, args.replan_hz, pushes, iters, args.solver)
-        print(f"  {time.perf_counter() - t0:.1f} s wall")
-        runs[mode] = (L, report(model, mj, ids, L, 1.0 / args.replan_hz))
+    iters = args.iters if args.iters is not None else (2 if args.solver == "gauss-newton" else 6)
+    runs, cache = {}, {}
+    for pushed in scenarios:
+        for mode in modes:
+            name = mode + ("" if pushed else "_no_push")
+            print(f"running {name} ({args.duration} s simulated)", flush=True)
+            t0 = time.perf_counter()
+            L = simulate(mj, ids, model, args.duration, mode, args.replan_hz, PUSHES if pushed else (), iters,
+                         args.solver, plan_cache=cache)
+            print(f"  {time.perf_counter() - t0:.1f} s wall")
+            runs[name] = (L, report(model, mj, ids, L, 1.0 / args.replan_hz))
     print_table({k: v[1] for k, v in runs.items()})
-    R = runs["mpc"][1]
+    main_run = next(iter(runs))  # "mpc" (with pushes) or "mpc_no_push"
+    R = runs[main_run][1]
     rt = R["median solve [ms]"] <= 1e3 / args.replan_hz
     rt_cpu = R["median solve, CPU time [ms]"] <= 1e3 / args.replan_hz
     print(f"\nre-planning at {R['re-plans per second']:.0f} Hz (simulated); per re-plan on one thread: median "
@@ -666,8 +675,8 @@ def main(argv=None):
           f"{'fits' if rt_cpu else 'does NOT fit'} it in CPU time")
     if args.out:
         out = {}
-        for mode, (L, Rm) in runs.items():
-            pre = "" if mode == "mpc" else "open_loop_"
+        for mode, (L, Rm) in runs.items():  # the first MPC run unprefixed, the others prefixed by their name
+            pre = "" if mode == main_run else mode + "_"
             for k in ("t", "q", "qd", "tau", "tau_cmd", "tau_ff", "q_plan", "push", "contacts", "solve_time",
                       "solve_cpu", "replan_t"):
                 out[pre + k] = L[k]
@@ -681,7 +690,8 @@ def main(argv=None):
         np.savez(args.out, **out)
         print(f"saved {args.out}")
     if args.fig_dir:
-        save_figures(args.fig_dir, runs, model)
+        save_figures(args.fig_dir, {k: v for k, v in runs.items() if k.endswith("no_push") == (not scenarios[0])},
+                     model)
         print(f"figures in {args.fig_dir}")
     return 0
 
