@@ -11,7 +11,7 @@ part of the workspace: far reaches exceed the URDF torque limits (87 Nm joints 1
 most exceed the velocity limits (2.175 / 2.61 rad/s).
 
 A policy ``torch.nn.Module`` maps the task (target position) to the control points of a degree-5 B-spline
-of the seven joints over a fixed window of ``--duration`` (1.5 s): start at rest in the ready pose, end at
+of the seven joints over a fixed window of ``--duration`` (2 s): start at rest in the ready pose, end at
 rest. It is trained with Adam in mini-batches from a ``DataLoader`` twice, from the same initial weights
 and the same batches:
 
@@ -61,14 +61,15 @@ TARGET_R = (0.35, 0.8)
 TARGET_AZIMUTH = (-0.9, 0.9)
 TARGET_Z = (0.05, 0.5)
 TARGET_CLEARANCE = 0.08              # targets keep this much more than the radius from the obstacle centre
-N_CTRL, DEGREE = 32, 5               # policy spline: 3 start points fixed (rest at Q_HOME), 3 end points tied
+N_CTRL, DEGREE = 40, 5               # policy spline: 3 start points fixed (rest at Q_HOME), 3 end points tied
 # feasibility inside the loss: limits tightened by margins so that held-out tasks meet the true ones
 TAU_MARGIN, VEL_MARGIN = 0.05, 0.05  # fraction of the limit
 CLEARANCE_MARGIN = 0.04              # m between collision spheres and the obstacle
 REACH_TOL = 0.005                    # m at the end of the window
-# residuals scaled to be dimensionless, 1 = 1 % of a torque or velocity limit, 0.01 rad, 1 cm; the
-# penalty weight grows geometrically from DYN_WEIGHT[0] to DYN_WEIGHT[1] over the first RAMP of the epochs
-SCALES = dict(tau=0.01, vel=0.01, pos=0.01, clear=0.01, reach=0.01)
+# residuals scaled to be dimensionless, 1 = 1 % of a torque or velocity limit, 0.01 rad, 1 cm (5 mm for
+# the reach); the penalty weight grows geometrically from DYN_WEIGHT[0] to DYN_WEIGHT[1] over the first
+# RAMP of the epochs
+SCALES = dict(tau=0.01, vel=0.01, pos=0.01, clear=0.01, reach=0.005)
 DYN_WEIGHT = (1e-4, 100.0)
 RAMP = 0.6
 
@@ -413,10 +414,10 @@ def main(argv=None):
     ap.add_argument("--finetune-lr", type=float, default=1e-3, help="Adam learning rate of the branches")
     ap.add_argument("--dyn-weight", type=float, nargs=2, default=DYN_WEIGHT,
                     help="initial and final weight of the feasibility penalty")
-    ap.add_argument("--samples", type=int, default=76, help="time samples per trajectory in the loss")
-    ap.add_argument("--eval-samples", type=int, default=151, help="time samples in the evaluation and --out")
+    ap.add_argument("--samples", type=int, default=101, help="time samples per trajectory in the loss")
+    ap.add_argument("--eval-samples", type=int, default=201, help="time samples in the evaluation and --out")
     ap.add_argument("--reach-time", type=float, default=0.5, help="duration of the demonstrated reaches [s]")
-    ap.add_argument("--duration", type=float, default=1.5, help="trajectory window [s]")
+    ap.add_argument("--duration", type=float, default=2.0, help="trajectory window [s]")
     ap.add_argument("--hidden", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)

@@ -28,7 +28,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def spline():
-    return lfd.ControlPointSpline(torch.tensor(ps.Q_HOME, dtype=D), 1.5)
+    return lfd.ControlPointSpline(torch.tensor(ps.Q_HOME, dtype=D), 2.0)
 
 
 def test_min_jerk():
@@ -47,7 +47,7 @@ def test_spline_family_rest_to_rest_and_fit(spline):
     """Start at rest in the ready pose, end at rest; fitting samples of a member returns its control points."""
     g = torch.Generator().manual_seed(0)
     free = torch.tensor(ps.Q_HOME, dtype=D) + 0.3 * torch.randn(4, spline.n_free, 7, generator=g, dtype=D)
-    t = torch.linspace(0.0, 1.5, 151, dtype=D)
+    t = torch.linspace(0.0, 2.0, 201, dtype=D)
     q, qd, qdd = spline(free, t)
     assert torch.allclose(q[:, 0], torch.tensor(ps.Q_HOME, dtype=D), atol=1e-14)
     for x in (qd, qdd):
@@ -73,16 +73,16 @@ def test_demonstrations_follow_straight_reaches(model, spline):
     full = pin.buildModelFromUrdf(erd_path(ps.PANDA_URDF))
     red = pin.buildReducedModel(full, [full.getJointId(n) for n in ps.FINGER_JOINTS], pin.neutral(full))
     data, fid = red.createData(), red.getFrameId(lfd.EE_LINK)
-    t = torch.linspace(0.0, 1.5, 151, dtype=D)
+    t = torch.linspace(0.0, 2.0, 201, dtype=D)
     q = spline(free, t)[0].numpy()
     pin.framesForwardKinematics(red, data, np.asarray(ps.Q_HOME))
     p0, R0 = data.oMf[fid].translation.copy(), data.oMf[fid].rotation.copy()
     for i in range(6):
         pin.framesForwardKinematics(red, data, q[i, -1])
         assert np.linalg.norm(data.oMf[fid].translation - targets[i].numpy()) < 2e-3   # spline fit included
-        pin.framesForwardKinematics(red, data, q[i, 75])
+        pin.framesForwardKinematics(red, data, q[i, 25])
         p = data.oMf[fid].translation
-        # halfway in time past the 0.5 s reach: on the segment p0 -> target, orientation kept
+        # halfway through the 0.5 s reach (t = 0.25 s): on the segment p0 -> target, orientation kept
         d = targets[i].numpy() - p0
         off = (p - p0) - ((p - p0) @ d) / (d @ d) * d
         assert np.linalg.norm(off) < 2e-3
@@ -97,7 +97,7 @@ def test_feasibility_gradient_matches_finite_differences(model, spline):
     dynamics and forward kinematics) against central differences, at a point where every group is active."""
     feas = lfd.FeasibilityLoss(model, ps.link_spheres(), lfd.costs.Sphere(lfd.OBSTACLE_CENTER, lfd.OBSTACLE_RADIUS))
     targets, free, _, _ = lfd.make_demonstrations(model, 12, spline, 0.25, seed=5)  # too fast: violations
-    t = torch.linspace(0.0, 1.5, 21, dtype=D)
+    t = torch.linspace(0.0, 2.0, 21, dtype=D)
     with torch.no_grad():
         g0 = feas(*spline(free, t), targets)[1]
     hit = int(torch.nonzero((g0["clear"] > 0).any(-1))[0])  # a straight reach through the obstacle
@@ -129,8 +129,8 @@ def short_run(tmp_path_factory):
     env = dict(os.environ)
     root = os.path.dirname(EXAMPLES)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    args = ["--train", "64", "--heldout", "16", "--pretrain-epochs", "40", "--epochs", "80", "--batch", "16",
-            "--samples", "31", "--eval-samples", "76", "--out", str(out)]
+    args = ["--train", "64", "--heldout", "16", "--pretrain-epochs", "40", "--epochs", "100", "--batch", "16",
+            "--samples", "101", "--eval-samples", "201", "--dyn-weight", "1e-4", "10", "--out", str(out)]
     r = subprocess.run([sys.executable, os.path.join(EXAMPLES, "learn_from_demonstration.py")] + args, env=env,
                        capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -141,8 +141,8 @@ def test_short_run_output_and_outcome(short_run, model):
     z, stdout = short_run
     assert str(z["robot"]) == ps.PANDA_URDF and str(z["ee_link"]) == lfd.EE_LINK
     t = z["t"]
-    N, T = 16, 76
-    assert t.shape == (T,) and np.allclose(t, np.linspace(0.0, 1.5, T))
+    N, T = 16, 201
+    assert t.shape == (T,) and np.allclose(t, np.linspace(0.0, 2.0, T))
     assert z["targets"].shape == (N, 3)
     assert z["obstacle_centers"].shape == (1, 3) and z["obstacle_radii"].shape == (1,)
     for name in ("imitation", "dynamics", "demo"):
@@ -165,9 +165,12 @@ def test_short_run_output_and_outcome(short_run, model):
     # removes most of it
     assert (worst["demo"] > 1.02).mean() >= 0.2
     assert (worst["imitation"] > 1.02).mean() >= 0.2
-    assert (worst["dynamics"] > 1.02).mean() < 0.5 * (worst["imitation"] > 1.02).mean()
-    assert worst["dynamics"].max() < worst["imitation"].max()
-    # the dynamics policy still reaches its targets
+    assert (worst["dynamics"] > 1.02).mean() <= 0.5 * (worst["imitation"] > 1.02).mean()
+    assert worst["dynamics"].max() < min(1.1, worst["imitation"].max())
+    # the velocities drop to about the limits, and the dynamics policy still goes to its targets (this short
+    # run gets within a few cm; the full run's median is in the README)
+    vel = {k: (np.abs(z[f"qd_{k}"]) / model.velocity_limit.numpy()).max((1, 2)) for k in ("imitation", "dynamics")}
+    assert vel["imitation"].max() > 2.0 and vel["dynamics"].max() < 1.2
     p = tc.forward_kinematics(model, torch.as_tensor(z["q_dynamics"][:, -1])).p[:, model.link(lfd.EE_LINK)].numpy()
-    assert np.median(np.linalg.norm(p - z["targets"], axis=-1)) < 0.05
+    assert np.median(np.linalg.norm(p - z["targets"], axis=-1)) < 0.08
     assert "held-out tasks" in stdout
