@@ -300,12 +300,13 @@ def capsule_clearance(model: tc.Model, q: torch.Tensor, center, radius) -> torch
     fk = tc.forward_kinematics(model, q)
     idx = [model.link(c[0]) for c in caps]
     R, p = fk.R[..., idx, :, :], fk.p[..., idx, :]
-    a = torch.as_tensor(np.stack([c[1] for c in caps]), dtype=q.dtype)
-    b = torch.as_tensor(np.stack([c[2] for c in caps]), dtype=q.dtype)
-    r = torch.as_tensor([c[3] for c in caps], dtype=q.dtype)
+    kw = dict(dtype=q.dtype, device=q.device)
+    a = torch.as_tensor(np.stack([c[1] for c in caps]), **kw)
+    b = torch.as_tensor(np.stack([c[2] for c in caps]), **kw)
+    r = torch.as_tensor([c[3] for c in caps], **kw)
     A = p + (R @ a[..., None])[..., 0]
     Bp = p + (R @ b[..., None])[..., 0]
-    c = torch.as_tensor(center, dtype=q.dtype)
+    c = torch.as_tensor(center, **kw)
     d = Bp - A
     s = (((c - A) * d).sum(-1) / (d * d).sum(-1)).clamp(0.0, 1.0)
     dist = (c - A - s[..., None] * d).norm(dim=-1) - r - radius

@@ -461,7 +461,7 @@ def open_loop_plan(model: tc.Model, q_home: torch.Tensor, duration: float, knot_
     def fun():
         c, g, _ = prob.evaluate(*sp(t, 2), target)
         return c, g
-    res = penalty_method(fun, sp, (), weight0=W_PENALTY, growth=10.0, tol=1e-2, max_outer=4, inner_iters=150,
+    res = penalty_method(fun, sp, (), weight0=W_PENALTY, growth=10.0, tol=1e-2, max_outer=5, inner_iters=400,
                          progress=progress)
     return sp, res
 
@@ -637,7 +637,8 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=4.5, help="simulated time [s]")
     ap.add_argument("--replan-hz", type=float, default=50.0, help="re-planning rate (simulated time)")
     ap.add_argument("--solver", default="gauss-newton", choices=("gauss-newton", "lbfgs"),
-                    help="re-planning solver: Gauss-Newton on the analytic Jacobians, or L-BFGS on the analytic gradient")
+                    help="re-planning solver: Gauss-Newton on the analytic Jacobians, or L-BFGS on the analytic "
+                         "gradient")
     ap.add_argument("--iters", type=int, default=None,
                     help="iterations per re-plan (default: 2 Gauss-Newton steps, 6 L-BFGS iterations)")
     ap.add_argument("--pushes", default="with", choices=("with", "without", "both"),

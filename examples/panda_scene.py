@@ -95,7 +95,8 @@ def collision_capsules() -> List[Tuple[str, np.ndarray, np.ndarray, float]]:
     return out
 
 
-def link_spheres(links: Sequence[str] = None, spacing: float = 1.0) -> List[Tuple[str, Tuple[float, float, float], float]]:
+def link_spheres(links: Sequence[str] = None,
+                 spacing: float = 1.0) -> List[Tuple[str, Tuple[float, float, float], float]]:
     """Spheres ``(link, offset, radius)`` filling the collision capsules of ``links`` (default: every link but
     the base ``panda_link0``): centres evenly along each capsule's axis, end points included, at most
     ``spacing * radius`` apart (the union then lies inside the capsule and misses at most

@@ -174,3 +174,25 @@ def test_short_run_output_and_outcome(short_run, model):
     p = tc.forward_kinematics(model, torch.as_tensor(z["q_dynamics"][:, -1])).p[:, model.link(lfd.EE_LINK)].numpy()
     assert np.median(np.linalg.norm(p - z["targets"], axis=-1)) < 0.08
     assert "held-out tasks" in stdout
+
+
+def test_pure_torch_path_gives_the_same_loss(model, spline):
+    """The loss and its gradient on the pure-torch path (what --device cuda runs) equal the C++ path's."""
+    feas = lfd.FeasibilityLoss(model, ps.link_spheres(), lfd.costs.Sphere(lfd.OBSTACLE_CENTER, lfd.OBSTACLE_RADIUS))
+    targets, free, _, _ = lfd.make_demonstrations(model, 4, spline, 0.3, seed=9)
+    t = torch.linspace(0.0, 2.0, 41, dtype=D)
+    out = {}
+    for backend in ("auto", "torch"):
+        tc.set_backend(backend)
+        try:
+            x = free.clone().requires_grad_()
+            pen, _ = feas(*spline(x, t), targets)
+            pen.sum().backward()
+            m = lfd.evaluate(model, *(y.detach() for y in spline(x, t)), targets, spline(free, t)[0])
+            out[backend] = (pen.detach(), x.grad, m)
+        finally:
+            tc.set_backend("auto")
+    (p0, g0, m0), (p1, g1, m1) = out["auto"], out["torch"]
+    assert torch.allclose(p0, p1, rtol=1e-10, atol=0) and torch.allclose(g0, g1, rtol=1e-9, atol=1e-9 * g0.abs().max())
+    for k in m0:
+        assert np.allclose(m0[k], m1[k], rtol=1e-10, atol=1e-12), k
