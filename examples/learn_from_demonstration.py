@@ -12,16 +12,19 @@ most exceed the velocity limits (2.175 / 2.61 rad/s).
 
 A policy ``torch.nn.Module`` maps the task (target position) to the control points of a degree-5 B-spline
 of the seven joints over a fixed window of ``--duration`` (2 s): start at rest in the ready pose, end at
-rest. It is trained with Adam in mini-batches from a ``DataLoader`` twice, from the same initial weights
-and the same batches:
+rest. It is trained with Adam in mini-batches from a ``DataLoader``: a shared pre-training on imitation,
+then two branches from the same weights and the same batches:
 
 * ``imitation``: mean squared joint distance to the demonstration over the window;
-* ``dynamics``: the same plus weighted feasibility penalties from :mod:`torch_cmtm.costs`, evaluated for
-  the whole mini-batch and every time sample in one :class:`~torch_cmtm.costs.Context` (one
-  ``inverse_dynamics`` call on ``(batch, T, 7)``, one forward kinematics): torque limits (``TorqueLimit``,
-  inverse dynamics, Eq. 36), velocity and position limits, clearance between the arm's collision spheres
-  and the obstacle (``ObstacleDistance``), and reaching the target at the end (``ViaPoint``, forward
-  kinematics, Eq. 10). Gradients come from the library's analytic backward.
+* ``dynamics``: the same plus feasibility penalties from :mod:`torch_cmtm.costs` whose weight grows over
+  the epochs, evaluated for the whole mini-batch and every time sample in one
+  :class:`~torch_cmtm.costs.Context` (one ``inverse_dynamics`` call on ``(batch, T, 7)``, one forward
+  kinematics): torque limits (``TorqueLimit``, inverse dynamics, Eq. 36), velocity and position limits,
+  clearance between the arm's collision spheres and the obstacle (``ObstacleDistance``), and reaching the
+  target at the end (``ViaPoint``, forward kinematics, Eq. 10); and a small ``Smoothness`` cost (mean
+  squared joint acceleration). Gradients come from the library's analytic backward. The limits are
+  tightened by margins inside the loss, and the loss samples each trajectory about three times per knot
+  interval of the spline: sampled more coarsely, the policy learns to hide torque peaks between samples.
 
 On the held-out tasks both policies are compared (fraction that violates a torque limit or collides,
 worst violations, target error, distance to the demonstration), figures are written (training curves,
@@ -63,15 +66,16 @@ TARGET_Z = (0.05, 0.5)
 TARGET_CLEARANCE = 0.08              # targets keep this much more than the radius from the obstacle centre
 N_CTRL, DEGREE = 40, 5               # policy spline: 3 start points fixed (rest at Q_HOME), 3 end points tied
 # feasibility inside the loss: limits tightened by margins so that held-out tasks meet the true ones
-TAU_MARGIN, VEL_MARGIN = 0.05, 0.05  # fraction of the limit
-CLEARANCE_MARGIN = 0.04              # m between collision spheres and the obstacle
+TAU_MARGIN, VEL_MARGIN = 0.08, 0.05  # fraction of the limit
+CLEARANCE_MARGIN = 0.06              # m between collision spheres and the obstacle
 REACH_TOL = 0.005                    # m at the end of the window
 # residuals scaled to be dimensionless, 1 = 1 % of a torque or velocity limit, 0.01 rad, 1 cm (5 mm for
 # the reach); the penalty weight grows geometrically from DYN_WEIGHT[0] to DYN_WEIGHT[1] over the first
 # RAMP of the epochs
 SCALES = dict(tau=0.01, vel=0.01, pos=0.01, clear=0.01, reach=0.005)
 DYN_WEIGHT = (1e-4, 100.0)
-RAMP = 0.6
+W_SMOOTH = 1e-2                      # Smoothness (mean squared joint acceleration) in the dynamics branch
+RAMP = 0.5
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -213,8 +217,8 @@ class FeasibilityLoss:
     """Weighted squared violations of the Panda's limits and of the task, from :mod:`torch_cmtm.costs`,
     for a mini-batch of trajectories ``(B, T, nq)`` evaluated in one :class:`~torch_cmtm.costs.Context`.
 
-    ``terms(targets)`` are the constraint terms; ``__call__`` returns the per-trajectory penalty (B,) and
-    the dimensionless residual groups (for logging)."""
+    ``__call__`` returns the per-trajectory penalty (B,), the smoothness cost (B,) (``Smoothness``, mean
+    squared joint acceleration times ``W_SMOOTH``) and the dimensionless residual groups."""
 
     def __init__(self, model: tc.Model, spheres, obstacle: costs.Obstacle):
         self.model = model
@@ -222,6 +226,7 @@ class FeasibilityLoss:
         self.velocity = costs.JointVelocityLimit(model, model.velocity_limit * (1 - VEL_MARGIN))
         self.position = costs.JointPositionLimit(model)
         self.clearance = costs.ObstacleDistance(model, spheres, [obstacle], margin=CLEARANCE_MARGIN)
+        self.smooth = costs.Smoothness(2, W_SMOOTH)
 
     def residuals(self, ctx: costs.Context, targets: torch.Tensor):
         """Dimensionless residual groups ``name -> (B, m)``, feasible iff <= 0."""
@@ -240,19 +245,21 @@ class FeasibilityLoss:
         ctx = costs.Context(self.model, q, qd, qdd)
         g = self.residuals(ctx, targets)
         pen = sum(torch.relu(v).square().sum(-1) for v in g.values())
-        return pen, g
+        return pen, self.smooth.penalty(ctx), g
 
 
 def train(policy: ReachPolicy, spline: ControlPointSpline, loader: DataLoader, t_train: torch.Tensor,
           feas: FeasibilityLoss, dyn_weight=None, epochs: int = 200, lr: float = 3e-3, ramp: float = RAMP,
           log=print, name: str = ""):
-    """Adam on ``imitation + w * feasibility``, ``w`` growing geometrically from ``dyn_weight[0]`` to
-    ``dyn_weight[1]`` over the first ``ramp`` of the epochs (a penalty continuation), lr cosine-annealed
-    to lr/20. ``dyn_weight=None``: imitation alone (the feasibility is still evaluated, without gradient,
-    for the training curves). Returns the per-epoch history (means over the epoch's batches)."""
+    """Adam on ``imitation + smoothness + w * feasibility``, ``w`` growing geometrically from
+    ``dyn_weight[0]`` to ``dyn_weight[1]`` over the first ``ramp`` of the epochs (a penalty continuation),
+    lr cosine-annealed to lr/20. ``dyn_weight=None``: imitation alone (the feasibility is still evaluated,
+    without gradient, for the training curves). Returns the per-epoch history (means over the epoch's
+    batches)."""
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs, eta_min=lr / 20)
-    hist = {k: [] for k in ("imitation", "feasibility", "tau", "vel", "clear", "reach", "weight", "time")}
+    hist = {k: [] for k in ("imitation", "feasibility", "smoothness", "tau", "vel", "clear", "reach", "weight",
+                            "time")}
     t_start = time.perf_counter()
     n_ramp = max(1, int(ramp * epochs))
     for ep in range(epochs):
@@ -266,17 +273,18 @@ def train(policy: ReachPolicy, spline: ControlPointSpline, loader: DataLoader, t
             imit = (q - q_demo).square().mean((1, 2))
             loss = imit.mean()
             if w > 0:
-                pen, g = feas(q, qd, qdd, targets)
-                loss = loss + w * pen.mean()
+                pen, smooth, g = feas(q, qd, qdd, targets)
+                loss = loss + smooth.mean() + w * pen.mean()
             else:
                 with torch.no_grad():
-                    pen, g = feas(q.detach(), qd.detach(), qdd.detach(), targets)
+                    pen, smooth, g = feas(q.detach(), qd.detach(), qdd.detach(), targets)
             opt.zero_grad()
             loss.backward()
             opt.step()
             nb += 1
             sums["imitation"] += float(imit.detach().mean())
             sums["feasibility"] += float(pen.detach().mean())
+            sums["smoothness"] += float(smooth.detach().mean())
             for k in ("tau", "vel", "clear", "reach"):
                 if k in g:
                     sums[k] += float(torch.relu(g[k].detach()).amax(-1).mean())
@@ -406,7 +414,7 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="save the held-out trajectories to this .npz")
     ap.add_argument("--fig-dir", default=None, help="save the figures here")
     ap.add_argument("--device", default="cpu", help="torch device (e.g. cuda: the pure-torch path)")
-    ap.add_argument("--train", type=int, default=250, help="training demonstrations")
+    ap.add_argument("--train", type=int, default=300, help="training demonstrations")
     ap.add_argument("--heldout", type=int, default=50, help="held-out tasks")
     ap.add_argument("--pretrain-epochs", type=int, default=150, help="epochs of the shared imitation pre-training")
     ap.add_argument("--epochs", type=int, default=250, help="epochs of each branch after the pre-training")

@@ -99,15 +99,15 @@ def test_feasibility_gradient_matches_finite_differences(model, spline):
     targets, free, _, _ = lfd.make_demonstrations(model, 12, spline, 0.25, seed=5)  # too fast: violations
     t = torch.linspace(0.0, 2.0, 21, dtype=D)
     with torch.no_grad():
-        g0 = feas(*spline(free, t), targets)[1]
+        g0 = feas(*spline(free, t), targets)[2]
     hit = int(torch.nonzero((g0["clear"] > 0).any(-1))[0])  # a straight reach through the obstacle
     sel = [hit] + [i for i in range(12) if i != hit][:2]
     free = free[sel].clone()
     targets = targets[sel] + 0.05  # and the targets moved by 5 cm: the reach term is active too
 
     def loss(x):
-        pen, g = feas(*spline(x, t), targets)
-        return pen.sum(), g
+        pen, smooth, g = feas(*spline(x, t), targets)
+        return pen.sum() + smooth.sum(), g
     x = free.clone().requires_grad_()
     val, g = loss(x)
     for k in ("tau", "vel", "clear", "reach"):
@@ -186,8 +186,8 @@ def test_pure_torch_path_gives_the_same_loss(model, spline):
         tc.set_backend(backend)
         try:
             x = free.clone().requires_grad_()
-            pen, _ = feas(*spline(x, t), targets)
-            pen.sum().backward()
+            pen, smooth, _ = feas(*spline(x, t), targets)
+            (pen.sum() + smooth.sum()).backward()
             m = lfd.evaluate(model, *(y.detach() for y in spline(x, t)), targets, spline(free, t)[0])
             out[backend] = (pen.detach(), x.grad, m)
         finally:
