@@ -74,7 +74,7 @@ REACH_TOL = 0.005                    # m at the end of the window
 # RAMP of the epochs
 SCALES = dict(tau=0.01, vel=0.01, pos=0.01, clear=0.01, reach=0.005)
 DYN_WEIGHT = (1e-4, 100.0)
-W_SMOOTH = 1e-2                      # Smoothness (mean squared joint acceleration) in the dynamics branch
+W_SMOOTH = 1e-3                      # Smoothness (mean squared joint acceleration) in the dynamics branch
 RAMP = 0.5
 
 
