@@ -66,13 +66,13 @@ TARGET_Z = (0.05, 0.5)
 TARGET_CLEARANCE = 0.08              # targets keep this much more than the radius from the obstacle centre
 N_CTRL, DEGREE = 40, 5               # policy spline: 3 start points fixed (rest at Q_HOME), 3 end points tied
 # feasibility inside the loss: limits tightened by margins so that held-out tasks meet the true ones
-TAU_MARGIN, VEL_MARGIN = 0.08, 0.05  # fraction of the limit
+TAU_MARGIN, VEL_MARGIN = 0.10, 0.08  # fraction of the limit
 CLEARANCE_MARGIN = 0.06              # m between collision spheres and the obstacle
-REACH_TOL = 0.005                    # m at the end of the window
+REACH_TOL = 0.003                    # m at the end of the window
 # residuals scaled to be dimensionless, 1 = 1 % of a torque or velocity limit, 0.01 rad, 1 cm (5 mm for
 # the reach); the penalty weight grows geometrically from DYN_WEIGHT[0] to DYN_WEIGHT[1] over the first
 # RAMP of the epochs
-SCALES = dict(tau=0.01, vel=0.01, pos=0.01, clear=0.01, reach=0.005)
+SCALES = dict(tau=0.01, vel=0.01, pos=0.01, clear=0.01, reach=0.0025)
 DYN_WEIGHT = (1e-4, 100.0)
 W_SMOOTH = 1e-3                      # Smoothness (mean squared joint acceleration) in the dynamics branch
 RAMP = 0.5
