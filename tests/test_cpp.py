@@ -343,27 +343,82 @@ def test_model_cache_and_inertia_check():
 
 
 def test_cpu_calls_take_the_cpp_path(monkeypatch):
-    """Public functions on CPU tensors go through the C++ kernels (a broken build cannot hide behind the
-    pure-torch fallback): make the torch recursion raise and call everything once."""
+    """Public functions on CPU tensors go through the C++ kernels, and their gradients through the
+    analytic backward (C++ VJPs), never the pure-torch recursion: make every torch recursion raise
+    (tests/fastpath.py) and call everything once, forward and backward."""
     if FORCED:
         pytest.skip("TORCH_CMTM_FORCE_TORCH is set")
     from torch_cmtm import backend
-    from torch_cmtm.algorithms import kinematics
+    from fastpath import forbid_torch_recursion
 
     m, _ = load_pair("talos")
-    q, qd, qdd = (torch.randn(4, m.nv, dtype=torch.float64) * 0.3 for _ in range(3))
+    q, qd, qdd = (torch.randn(4, m.nv, dtype=torch.float64, generator=torch.Generator().manual_seed(k)) * 0.3
+                  for k in range(3))  # nq = nv (free joint: [p, rotation vector])
+    q[:, 2] += 1.0  # base above the ground: f_z != 0 for the ZMP
     assert backend.uses_cpp(q)
-
-    def boom(*a, **k):
-        raise AssertionError("the pure-torch recursion ran for CPU tensors")
-
-    monkeypatch.setattr(backend, "body_states", boom)
-    monkeypatch.setattr(kinematics, "body_states", boom)
+    forbid_torch_recursion(monkeypatch)
+    # without gradients
     tc.inverse_dynamics(m, q, qd, qdd)
     tc.forward_kinematics(m, q, qd, qdd)
     tc.external_wrench(m, q, qd, qdd)
+    tc.zmp(m, q, qd, qdd)
+    tc.joint_forces(m, q, qd, qdd)
+    tc.center_of_mass(m, q, qd, qdd)
+    tc.bias_forces(m, q, qd)
     tc.mass_matrix(m, q)
     tc.inverse_dynamics_jacobians(m, q, qd, qdd)
-    x = q.clone().requires_grad_()
-    (tc.inverse_dynamics(m, x, qd, qdd).square().sum() + tc.forward_kinematics(m, x).p.sum()).backward()
-    assert torch.isfinite(x.grad).all()
+    tc.external_wrench_jacobians(m, q, qd, qdd)
+    tc.zmp_jacobians(m, q, qd, qdd)
+    tc.link_state_jacobians(m, q, qd, qdd)
+    tc.center_of_mass_jacobians(m, q, qd, qdd)
+    tc.link_jacobian(m, q, m.link_names[-1])
+    # with gradients w.r.t. every input (mass_matrix's dM/dq is left to autograd through the CRBA reference)
+    ins = [x.clone().requires_grad_() for x in (q, qd, qdd)]
+    fk = tc.forward_kinematics(m, *ins)
+    fr = tc.joint_forces(m, *ins)
+    c, cd, cdd = tc.center_of_mass(m, *ins)
+    loss = (tc.inverse_dynamics(m, *ins).square().sum() + tc.external_wrench(m, *ins).square().sum()
+            + tc.zmp(m, *ins).square().sum() + fk.p.sum() + fk.R.sum() + fk.twist.sum() + fk.acc.sum()
+            + fr.f.square().sum() + fr.fj.square().sum() + (c + cd + cdd).sum()
+            + tc.bias_forces(m, ins[0], ins[1]).sum() + tc.link_jacobian(m, ins[0], m.link_names[-1]).sum())
+    loss.backward()
+    for x in ins:
+        assert x.grad is not None and torch.isfinite(x.grad).all()
+
+
+def test_cost_terms_take_the_cpp_path(monkeypatch):
+    """Every cost term (torch_cmtm.costs), forward and backward, on CPU tensors: no torch recursion."""
+    if FORCED:
+        pytest.skip("TORCH_CMTM_FORCE_TORCH is set")
+    import trimesh
+    from torch_cmtm import costs as C
+    from fastpath import forbid_torch_recursion
+
+    m, _ = load_pair("talos")
+    g = torch.Generator().manual_seed(3)
+    q = 0.2 * torch.randn(2, 5, m.nq, dtype=torch.float64, generator=g)
+    qd, qdd, qddd = (0.3 * torch.randn(2, 5, m.nv, dtype=torch.float64, generator=g) for _ in range(3))
+    q[..., 2] += 1.0  # base above the ground (ZMP defined)
+    feet = [("left_sole_link", (0.0, 0.0, 0.0), 0.05), ("right_sole_link", (0.0, 0.0, 0.0), 0.05),
+            ("arm_left_7_link", (0.0, 0.0, -0.1), 0.08), ("arm_right_7_link", (0.0, 0.0, -0.1), 0.08)]
+    box = trimesh.creation.box((0.3, 0.3, 0.3))
+    box.apply_translation((0.8, 0.0, 1.0))
+    obstacles = [C.Sphere((0.5, 0.3, 1.0), 0.1), C.Capsule((0.4, -0.5, 0.0), (0.4, 0.5, 1.5), 0.05),
+                 C.Box((-0.5, 0.0, 0.5), (0.1, 0.2, 0.3)), C.Mesh(box)]
+    terms = [C.TorqueLimit(m, 50.0), C.JointPositionLimit(m), C.JointVelocityLimit(m, 1.0),
+             C.ViaPoint(m, "arm_left_7_link", (0.0, 0.0, -0.1), 2, (0.3, 0.4, 1.0)),
+             C.ObstacleDistance(m, feet, obstacles, margin=0.05),
+             C.ObstacleDistance(m, feet, obstacles[:2], margin=0.05, backend="fcl"),
+             C.SelfCollision(m, feet, min_distance=0.05),
+             C.ZMPSupport(m, [(-0.1, -0.1), (0.1, -0.1), (0.1, 0.1), (-0.1, 0.1)]),
+             C.WrenchLimit(m, [-100.0] * 6, [100.0] * 6), C.Smoothness(2), C.Smoothness(3)]
+    forbid_torch_recursion(monkeypatch)
+    ins = [x.clone().requires_grad_() for x in (q, qd, qdd, qddd)]
+    ctx = C.Context(m, ins[0], ins[1], ins[2], qddd=ins[3])
+    for t in terms:
+        t.violation(ctx)
+    loss = C.total_penalty(terms, ctx).sum() + C.max_violation(terms, ctx).sum()
+    loss = loss + sum(t.residual(ctx).sum() for t in terms)
+    loss.backward()
+    for x in ins[:3]:
+        assert x.grad is not None and torch.isfinite(x.grad).all()

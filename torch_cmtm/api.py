@@ -12,7 +12,6 @@ import torch
 
 from . import backend
 from .algorithms import dynamics as dyn
-from .algorithms.kinematics import body_states, link_states
 from .model import Model
 from .spatial import A, cmtm
 from .validation import check_state, gravity_acc
@@ -64,8 +63,7 @@ def joint_forces(model: Model, q, qd, qdd, gravity=None):
     """Per body: inertial forces ``f_b`` (Eq. 18) and joint constraint forces ``f_b^{p(b)}`` (Eq. 31),
     each (..., nb, 6) in the body frame (bodies are fixed-joint-merged links; see ``model.parent``)."""
     m, q, qd, qdd = check_state(model, "joint_forces", q, qd, qdd, need=("q", "qd", "qdd"))
-    bs = body_states(m, q, qd, qdd, gravity_acc(m, gravity, q))
-    return dyn.body_forces(m, bs)
+    return backend.joint_forces(m, q, qd, qdd, gravity_acc(m, gravity, q))
 
 
 def external_wrench(model: Model, q, qd, qdd, gravity=None) -> torch.Tensor:

@@ -137,14 +137,30 @@ def _zero_acc(q):
     return q.new_zeros(q.shape[:-1] + (6,))
 
 
-def body_kinematics(m, q, qd, qdd) -> BodyStates:
-    """Body states with zero base acceleration, differentiable in the active gradient mode."""
+def body_kinematics(m, q, qd, qdd, base_acc=None) -> BodyStates:
+    """Body states (zero base acceleration unless given), differentiable in the active gradient mode:
+    C++ forward (CPU) and the analytic ``fk_vjp`` backward through :class:`~torch_cmtm.autograd.KinematicsFn`."""
+    ba = _zero_acc(q) if base_acc is None else base_acc
     if _twin(q, qd, qdd):
-        return body_states(m, q, qd, qdd, _zero_acc(q))
+        return body_states(m, q, qd, qdd, ba)
     if _needs_grad(q, qd, qdd):
         from .autograd import KinematicsFn
-        return BodyStates(*KinematicsFn.apply(q, qd, qdd, m, _zero_acc(q)))
-    return forward_states(m, q, qd, qdd, _zero_acc(q), False)[0]
+        return BodyStates(*KinematicsFn.apply(q, qd, qdd, m, ba))
+    return forward_states(m, q, qd, qdd, ba, False)[0]
+
+
+def joint_forces(m, q, qd, qdd, base_acc) -> "dyn.Forces":
+    """Inertial and joint constraint forces (Eqs. 18, 31). Without a gradient: one forward pass (C++ on
+    the CPU). With one: the body states of :func:`body_kinematics` (analytic backward) and the closed-form
+    force balance :func:`~torch_cmtm.algorithms.dynamics.joint_forces_from_world` on top, differentiated
+    by autograd (a few batched ops, no recursion); the twin differentiates the torch recursion."""
+    if _twin(q, qd, qdd):
+        return dyn.body_forces(m, body_states(m, q, qd, qdd, base_acc))
+    if not _needs_grad(q, qd, qdd):
+        return forward_states(m, q, qd, qdd, base_acc, True)[1]
+    bs = body_kinematics(m, q, qd, qdd, base_acc)
+    f = dyn.inertial_forces(m, bs)
+    return dyn.Forces(f, dyn.joint_forces_from_world(m, bs.R, bs.p, f))
 
 
 def link_kinematics(m, q, qd, qdd):

@@ -3,7 +3,9 @@
 - link inertial forces ``f_b = M_b dv_b - [v_b .]^T M_b v_b`` (Eq. 18), gravity entering as the base
   acceleration ``-g`` (DESIGN.md);
 - joint constraint forces ``f_b^{p(b)} = f_b + sum_{c in C(b)} A_c^{b -T} f_c^{b}`` (the force balance
-  behind Eq. 31), torques ``tau_b = K_b^T f_b^{p(b)}`` (Eq. 36);
+  behind Eq. 31), torques ``tau_b = K_b^T f_b^{p(b)}`` (Eq. 36); the same forces in closed form over the
+  world poses, ``f_b^{p(b)} = A_b^T sum_{c in subtree(b)} A_c^{-T} f_c`` (a masked sum, no recursion:
+  what autograd differentiates on top of the analytic forward pass);
 - the external wrench ``F_ex = f_W^{p(W)}`` (Eq. 39) in world coordinates about the origin, ZMP (Eq. 40
   on a plane of height h), centre of mass, and the composite-rigid-body mass matrix.
 """
@@ -14,10 +16,10 @@ from typing import NamedTuple
 import torch
 
 from ..model import Model
-from ..spatial import cross_force_dual, transform_force
+from ..spatial import cross_force_dual, inv_transform_force, transform_force
 from .kinematics import BodyStates
 
-__all__ = ["Forces", "body_forces", "external_wrench_from", "zmp_from_wrench", "com_from_states",
+__all__ = ["Forces", "body_forces", "inertial_forces", "subtree_mask", "joint_forces_from_world", "external_wrench_from", "zmp_from_wrench", "com_from_states",
            "composite_inertias", "mass_matrix_from", "torques_from"]
 
 
@@ -26,15 +28,44 @@ class Forces(NamedTuple):
     fj: torch.Tensor  # (..., nb, 6) joint constraint force f_b^{p(b)} (Eq. 31), body frame
 
 
-def body_forces(model: Model, bs: BodyStates) -> Forces:
+def inertial_forces(model: Model, bs: BodyStates) -> torch.Tensor:
+    """Eq. (18): ``f_b = M_b dv_b - [v_b .]^T M_b v_b`` (..., nb, 6), body frames."""
     Mv = (model.M @ bs.v[..., None])[..., 0]
-    f = (model.M @ bs.a[..., None])[..., 0] - cross_force_dual(bs.v, Mv)  # Eq. (18)
+    return (model.M @ bs.a[..., None])[..., 0] - cross_force_dual(bs.v, Mv)
+
+
+def body_forces(model: Model, bs: BodyStates) -> Forces:
+    """Inertial forces (Eq. 18) and joint constraint forces by the child-to-parent recursion (Eq. 31)."""
+    f = inertial_forces(model, bs)
     fjs = list(f.unbind(-2))
     for b in range(model.nb - 1, 0, -1):  # children before parents
         par = model.parent[b]
         if par >= 0:
             fjs[par] = fjs[par] + transform_force(bs.Rr[..., b, :, :], bs.pr[..., b, :], fjs[b])
     return Forces(f, torch.stack(fjs, -2))
+
+
+def subtree_mask(model: Model, dtype: torch.dtype, device) -> torch.Tensor:
+    """``S (nb, nb)`` with ``S[b, c] = 1`` when body c is in the subtree of body b (itself included),
+    cached on the model per dtype/device (it depends on the tree only)."""
+    cache = model.__dict__.setdefault("_subtree_mask", {})
+    key = (dtype, str(device))
+    if key not in cache:
+        S = torch.zeros(model.nb, model.nb, dtype=dtype)
+        for c in range(model.nb):
+            S[model.ancestors[c], c] = 1.0
+        cache[key] = S.to(device)
+    return cache[key]
+
+
+def joint_forces_from_world(model: Model, R: torch.Tensor, p: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """The force balance behind Eq. (31) in closed form: ``f_b^{p(b)} = A_b^T sum_{c in subtree(b)} A_c^{-T}
+    f_c`` with world poses ``R (..., nb, 3, 3)``, ``p (..., nb, 3)`` and inertial forces ``f (..., nb, 6)``
+    (body frames); returns (..., nb, 6) in the body frames. Equal to the recursion of :func:`body_forces`,
+    written without a loop over bodies so that autograd through it stays a handful of batched ops."""
+    W = transform_force(R, p, f)  # world wrenches about the origin
+    Fw = subtree_mask(model, f.dtype, f.device) @ W
+    return inv_transform_force(R, p, Fw)
 
 
 def torques_from(model: Model, fj: torch.Tensor) -> torch.Tensor:

@@ -16,7 +16,6 @@ import numpy as np
 import torch
 
 from ..algorithms.dynamics import zmp_from_wrench
-from ..algorithms.kinematics import body_states
 from ..api import external_wrench, forward_kinematics, inverse_dynamics
 from ..model import Model
 from ..validation import check_state
@@ -103,11 +102,11 @@ class Context:
     def link_poses(self) -> Tuple[torch.Tensor, torch.Tensor]:
         """World ``R (*batch, T, L, 3, 3)`` and ``p (*batch, T, L, 3)`` of every link (Eq. 10's pose part)."""
         def f():
-            z = self.q.new_zeros(self.q.shape[:-1] + (self.m.nv,))
-            bs = body_states(self.m, self.q, z, z, self.q.new_zeros(self.q.shape[:-1] + (6,)))
-            idx = torch.as_tensor(self.m.link_body, device=self.q.device)
-            Rb, pb = bs.R.index_select(-3, idx), bs.p.index_select(-2, idx)
-            return Rb @ self.m.link_R, pb + (Rb @ self.m.link_p[..., None])[..., 0]
+            # the poses of forward_kinematics (C++ on the CPU, analytic backward); reuse ctx.fk if built
+            fk = self._cache.get("fk")
+            if fk is None:
+                fk = forward_kinematics(self.model, self.q)
+            return fk.R, fk.p
         return self._cached("poses", f)
 
     @property
