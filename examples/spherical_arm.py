@@ -120,9 +120,23 @@ def arm_points(model: tc.Model, q: torch.Tensor):
 # zero-momentum connection and Magnus integration
 def rot_rates(r, rd, rdd):
     """Local angular velocity and acceleration of rotation vectors r(t): ``psi = Jr(r) r_dot``,
-    ``psi_dot = Jr r_ddot + Jr_dot r_dot`` (section 2.1's rotation-vector parameterisation)."""
-    J, Jd = so3.right_jacobian(r), so3.right_jacobian_dot(r, rd)
-    return (J @ rd[..., None])[..., 0], (J @ rdd[..., None] + Jd @ rd[..., None])[..., 0]
+    ``psi_dot = Jr r_ddot + Jr_dot r_dot`` (section 2.1's rotation-vector parameterisation), with
+    ``Jr = E - b [r x] + c [r x]^2`` applied by cross products (no 3x3 matrices): r, rd, rdd (..., 3)."""
+    t2, t, small = so3._angle_coeffs(r)
+    _, b, c = so3._sinc_terms(r)
+    tt = t * t  # the safe angle squared (1 on the small branch)
+    s, co = torch.sin(t), torch.cos(t)
+    # d b / d(t^2), d c / d(t^2), with Taylor branches near zero (as so3.right_jacobian_dot)
+    db = torch.where(small, -1.0 / 24 + t2 / 360, (t * s - 2 * (1 - co)) / (2 * tt * tt))
+    dc = torch.where(small, -1.0 / 120 + t2 / 2520, (3 * s - t * co - 2 * t) / (2 * tt * tt * t))
+    du = 2 * (r * rd).sum(-1, keepdim=True)  # d(t^2)/dt
+    b, c, db, dc = b[..., None], c[..., None], db[..., None] * du, dc[..., None] * du
+    cross = torch.linalg.cross
+    r_rd, r_rdd = cross(r, rd), cross(r, rdd)
+    r_r_rd = cross(r, r_rd)
+    w = rd - b * r_rd + c * r_r_rd
+    dw = rdd - b * r_rdd + c * cross(r, r_rdd) - db * r_rd + dc * r_r_rd + c * cross(rd, r_rd)
+    return w, dw
 
 
 def angular_momentum(M, R, p, v, w):
@@ -139,15 +153,25 @@ class Connection:
     """The zero-angular-momentum connection of the arm: for shapes r (..., 12) (rotation vectors of
     joints 2..5) and their first two derivatives, ``psi_1 = -G^-1 L_s`` in link 1's frame, where
     ``L_s`` is the angular momentum of the shape motion with the base at rest and identity orientation
-    and ``G`` (..., 3, 3) the locked inertia (momentum of a unit rigid rotation of the whole arm about
-    each world axis). Returns the base-frame link positions and end effector, the shape's local
-    rates ``w, dw`` (..., 12) and ``psi_1`` (..., 3)."""
+    and ``G`` (..., 3, 3) the locked inertia of the whole arm about the origin (the base block of the
+    mass matrix). Both come in closed form from one ``tc.forward_kinematics`` of ``q = (0, r)``,
+    ``qd = (0, w)`` (C++ forward, analytic backward):
+
+        L_s = sum_b R_b n_b + p_b x R_b f_b,   [f_b; n_b] = M_b [v_b; w_b]
+        G = sum_b R_b Ibar_b R_b^T + m_b (|p_b|^2 E - p_b p_b^T) + 2 (u_b . p_b) E - p_b u_b^T - u_b p_b^T
+
+    with ``Ibar_b`` the rotational inertia about the body origin and ``u_b = R_b m_b c_b`` (the lower
+    right block of ``A_b^-T M_b A_b^-1``). Returns ``q``, the shape's local rates ``w, dw`` (..., 12),
+    ``psi1`` (..., 3), ``G``, the base-frame joint centres ``P`` (..., 5, 3) and end effector ``ee``."""
 
     def __init__(self, model: tc.Model):
         self.model = model
         self.links = [model.link(f"link{k}") for k in range(1, 6)]
         self.ee = model.link("ee")
         self.M = model.M[[model.link_body[i] for i in self.links]]
+        self.mass = self.M[:, 0, 0]
+        self.mc = torch.stack((-self.M[:, 4, 2], self.M[:, 3, 2], -self.M[:, 3, 1]), -1)  # m c from [m c x]
+        self.Ibar = self.M[:, 3:, 3:]
 
     def __call__(self, r, rd, rdd):
         sh = r.shape[:-1]
@@ -159,16 +183,14 @@ class Connection:
         L = self.links
         R, p = fk.R[..., L, :, :], fk.p[..., L, :]
         Ls = angular_momentum(self.M, R, p, fk.v[..., L, :], fk.w[..., L, :])
-        # a rigid rotation with world angular velocity e_i: body twist (R^T (e_i x p), R^T e_i)
+        u = (R @ self.mc[..., None])[..., 0]
+        mp = self.mass[:, None] * p
+        outer = mp[..., :, None] * p[..., None, :] + p[..., :, None] * u[..., None, :] + u[..., :, None] * p[..., None, :]
+        trace = ((mp + 2 * u) * p).sum((-1, -2))
         E = torch.eye(3, dtype=r.dtype, device=r.device)
-        Rt = R.transpose(-1, -2)[..., None, :, :, :]                       # (..., 1, 5, 3, 3)
-        Eb = E[:, None, :].expand(*sh, 3, 5, 3)
-        pb = p[..., None, :, :].expand(*sh, 3, 5, 3)
-        wu = (Rt @ Eb[..., None])[..., 0]
-        vu = (Rt @ torch.linalg.cross(Eb, pb, dim=-1)[..., None])[..., 0]
-        G = angular_momentum(self.M, R[..., None, :, :, :], pb, vu, wu).transpose(-1, -2)
+        G = (R @ self.Ibar @ R.transpose(-1, -2) - outer).sum(-3) + trace[..., None, None] * E
         psi1 = -torch.linalg.solve(G, Ls[..., None])[..., 0]
-        return dict(q=q, w=w, dw=dw, psi1=psi1, P=p, ee=fk.p[..., self.ee, :])
+        return dict(q=q, w=w, dw=dw, psi1=psi1, G=G, P=p, ee=fk.p[..., self.ee, :])
 
 
 def prefix_products(E: torch.Tensor) -> torch.Tensor:
@@ -181,10 +203,13 @@ def prefix_products(E: torch.Tensor) -> torch.Tensor:
     return E
 
 
-def magnus4(w1: torch.Tensor, w2: torch.Tensor, dt: float) -> torch.Tensor:
-    """4th-order Magnus step of ``R_dot = R [psi x]`` from the angular velocities at the two Gauss
-    points of the step: ``Omega = dt/2 (w1 + w2) + sqrt(3)/12 dt^2 (w1 x w2)``, ``R+ = R exp(Omega)``."""
-    om = 0.5 * dt * (w1 + w2) + (math.sqrt(3.0) / 12.0) * dt * dt * torch.linalg.cross(w1, w2, dim=-1)
+def magnus4(w0: torch.Tensor, w1: torch.Tensor, d0: torch.Tensor, d1: torch.Tensor, dt: float) -> torch.Tensor:
+    """4th-order Magnus step of ``R_dot = R [psi x]`` from the angular velocities ``w0, w1`` and their
+    rates ``d0, d1`` at the two ends of the step (Hermite data: no samples inside the step):
+    ``Omega = dt/2 (w0 + w1) + dt^2/12 (d0 - d1) + dt^2/12 (w0 x w1)``, ``R+ = R exp(Omega)``. The first two
+    terms are the Hermite (corrected trapezoid) quadrature of ``int psi`` and the last the commutator term
+    ``dt^3/12 a0 x a1`` of ``psi = a0 + a1 (t - t_mid)``, both with O(dt^5) local error."""
+    om = 0.5 * dt * (w0 + w1) + (dt * dt / 12.0) * (d0 - d1 + torch.linalg.cross(w0, w1, dim=-1))
     return so3.exp(om)
 
 
@@ -231,13 +256,15 @@ def initial_shape(t, rng, amp=0.3, harmonics=2):
 class ArmProblem:
     """Shape B-spline (batch, n_ctrl, 12) on [0, 2]; base by the connection and Magnus integration.
 
-    ``set_grid(N)``: N steps (N + 1 samples, N even so t = 1 s is a sample). Each evaluation samples
-    the spline at the grid, at the two Gauss points of every step (Magnus) and at t +- h_fd of the
-    interior samples (psi_1_dot by central differences; psi_1_dot = 0 at the ends, where the shape
-    is at rest with zero acceleration). The difference's O(h_fd^2) truncation error is the whole
-    residual base torque (3.7e-4 Nm at h_fd = 1e-5, 3.7e-6 Nm at 1e-6; roundoff takes over near 1e-7)."""
+    ``set_grid(N)``: N steps, N + 1 samples (N even so that t = 1 s is a sample); every quantity is
+    evaluated at the samples only. The base rate ``psi_1_dot`` is exact: the base torque is affine in the
+    base acceleration, ``tau_1(x) = G x + b_1`` (G the locked inertia, ``b_1`` = inverse dynamics with
+    ``x = 0``), and the true ``psi_1_dot`` is the x that keeps the angular momentum at zero, i.e. makes
+    ``tau_1 = 0``: ``psi_1_dot = -G^-1 b_1`` (no finite differences; the residual base torque is round-off).
+    The base orientation follows from ``(psi_1, psi_1_dot)`` at the samples by the 4th-order Magnus
+    scheme of :func:`magnus4`."""
 
-    def __init__(self, model=None, n_ctrl=64, N=200, batch=1, dtype=torch.float64, h_fd=1e-6):
+    def __init__(self, model=None, n_ctrl=64, N=200, batch=1, dtype=torch.float64):
         self.model = build_model(dtype) if model is None else model
         self.dtype = dtype
         self.con = Connection(self.model)
@@ -245,19 +272,13 @@ class ArmProblem:
                               start=torch.zeros(12, dtype=dtype), end=None, start_zero_derivs=2,
                               end_zero_derivs=2, dtype=dtype)
         self.segs = torch.tensor(hoop_segments(), dtype=dtype)
-        self.h_fd = h_fd
         self.set_grid(N)
 
     def set_grid(self, N: int):
         if N % 2:
             raise ValueError(f"ArmProblem.set_grid: N must be even so that t = 1 s is a sample, got {N}")
         self.N, self.dt = N, T_END / N
-        tg = torch.linspace(0.0, T_END, N + 1, dtype=self.dtype)
-        c = math.sqrt(3.0) / 6.0
-        tgauss = torch.stack((tg[:-1] + self.dt * (0.5 - c), tg[:-1] + self.dt * (0.5 + c)), -1).reshape(-1)
-        ti = tg[1:-1]
-        self.t = tg
-        self.t_all = torch.cat((tg, tgauss, ti - self.h_fd, ti + self.h_fd))
+        self.t = torch.linspace(0.0, T_END, N + 1, dtype=self.dtype)
 
     def params(self):
         return [self.spline.free, self.spline.end_free]
@@ -292,24 +313,19 @@ class ArmProblem:
     def evaluate(self):
         """Per start and grid sample: base orientation R1, shape r, qd, qdd, tau, joint centres P,
         end effector, obstacle and pair distances."""
-        N, n1 = self.N, self.N + 1
-        r, rd, rdd = self.spline(self.t_all, 2)
+        r, rd, rdd = self.spline(self.t, 2)
         c = self.con(r, rd, rdd)
-        psi = c["psi1"]
-        pg = psi[:, :n1]
-        pga = psi[:, n1:n1 + 2 * N].reshape(-1, N, 2, 3)
-        pm, pp = psi[:, n1 + 2 * N:n1 + 3 * N - 1], psi[:, n1 + 3 * N - 1:]
-        Rs = prefix_products(magnus4(pga[..., 0, :], pga[..., 1, :], self.dt))
-        I = torch.eye(3, dtype=self.dtype).expand(Rs.shape[0], 1, 3, 3)
-        R1 = torch.cat((I, Rs), -3)
-        z = psi.new_zeros(psi.shape[0], 1, 3)
-        dpsi = torch.cat((z, (pp - pm) / (2 * self.h_fd), z), -2)
-        qd = torch.cat((pg, c["w"][:, :n1]), -1)
-        qdd = torch.cat((dpsi, c["dw"][:, :n1]), -1)
-        q0 = c["q"][:, :n1]  # no gravity: the torques do not depend on the base orientation
+        q0, psi, G = c["q"], c["psi1"], c["G"]  # no gravity: nothing depends on the base orientation
+        qd = torch.cat((psi, c["w"]), -1)
+        b = tc.inverse_dynamics(self.model, q0, qd, torch.cat((torch.zeros_like(psi), c["dw"]), -1))
+        dpsi = -torch.linalg.solve(G, b[..., :3, None])[..., 0]
+        qdd = torch.cat((dpsi, c["dw"]), -1)
         tau = tc.inverse_dynamics(self.model, q0, qd, qdd)
-        P = (R1[..., None, :, :] @ c["P"][:, :n1, :, :, None])[..., 0]
-        ee = (R1 @ c["ee"][:, :n1, :, None])[..., 0]
+        steps = magnus4(psi[:, :-1], psi[:, 1:], dpsi[:, :-1], dpsi[:, 1:], self.dt)
+        I = torch.eye(3, dtype=self.dtype).expand(psi.shape[0], 1, 3, 3)
+        R1 = torch.cat((I, prefix_products(steps)), -3)
+        P = (R1[..., None, :, :] @ c["P"][..., None])[..., 0]
+        ee = (R1 @ c["ee"][..., None])[..., 0]
         dobs = segment_distance(P[..., 1:, :], self.segs[:, 0], self.segs[:, 1])
         return dict(R1=R1, r=q0[..., 3:], qd=qd, qdd=qdd, tau=tau, P=P, ee=ee, dobs=dobs,
                     dself=pair_distances(P))

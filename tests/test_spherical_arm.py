@@ -188,9 +188,10 @@ def test_connection_zero_momentum_and_base_torque(model):
 
 
 def test_magnus_matches_fine_reference(model):
-    """Base orientation by the 4th-order Magnus scheme vs a reference: exponential midpoint rule (2nd
-    order, a different scheme) on 40000 steps of the same connection (itself within ~1e-7 of 80000
-    steps); the Magnus error shrinks ~16x when the step halves (200 -> 400 steps)."""
+    """Base orientation by the example's 4th-order Magnus scheme (Hermite data: psi_1 and its exact rate
+    at the samples) vs a reference: exponential midpoint rule (2nd order, a different scheme) on 40000
+    steps of the same connection (itself within ~1e-7 of 80000 steps); the Magnus error shrinks ~16x
+    when the step halves (400 -> 800 steps; 200 steps are within 2e-4)."""
     prob = _random_shape_problem(model, N=200)
     with torch.no_grad():
         Nref = 40000
@@ -201,11 +202,12 @@ def test_magnus_matches_fine_reference(model):
         Rref = sa.prefix_products(steps)[(Nref // 200) - 1::Nref // 200].numpy()   # t_k, k = 1..200
         R200 = prob.samples(0, 200)["R1"][1:]
         R400 = prob.samples(0, 400)["R1"][2::2]
-    err200, err400 = np.abs(R200 - Rref).max(), np.abs(R400 - Rref).max()
+        R800 = prob.samples(0, 800)["R1"][4::4]
+    err200, err400, err800 = (np.abs(R - Rref).max() for R in (R200, R400, R800))
     total_turn = float(so3.log(torch.as_tensor(R200[-1])).norm())
     assert total_turn > 0.1  # the base really turns
-    assert err200 < 2e-5 and err400 < 1e-6, (err200, err400)
-    assert err200 / err400 > 10.0, (err200, err400)
+    assert err200 < 2e-4 and err400 < 2e-5 and err800 < 1e-6, (err200, err400, err800)
+    assert err200 / err400 > 10.0 and err400 / err800 > 10.0, (err200, err400, err800)
 
 
 def test_bad_grid_raises(model):
