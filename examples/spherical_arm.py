@@ -101,6 +101,26 @@ def segment_distance(P: torch.Tensor, A: torch.Tensor, B: torch.Tensor) -> torch
     return (rel - s[..., None] * d).norm(dim=-1)
 
 
+class SegmentDistances:
+    """:func:`segment_distance` for fixed segments [A, B] (S, 3), vectorised for the optimiser: with
+    ``d = B - A`` and ``s = clamp((P.d - A.d) / |d|^2, 0, 1)``, ``|P - A - s d|^2 = |P|^2 - 2 P.A + |A|^2
+    - s (2 (P.d - A.d) - s |d|^2)``, i.e. two (3, S) matrix products and no (..., K, S, 3) intermediates.
+    The expansion costs a few digits where |P|, |A| >> the distance (here both <= ~1 m against 0.15 m:
+    ~1e-15 m)."""
+
+    def __init__(self, A: torch.Tensor, B: torch.Tensor):
+        self.A, self.d = A, B - A
+        self.dd = (self.d * self.d).sum(-1)
+        self.Ad = (A * self.d).sum(-1)
+        self.AA = (A * A).sum(-1)
+
+    def __call__(self, P: torch.Tensor) -> torch.Tensor:
+        Pd = P @ self.d.T - self.Ad
+        s = (Pd / self.dd).clamp(0.0, 1.0)
+        sq = (P * P).sum(-1, keepdim=True) - 2 * (P @ self.A.T) + self.AA - s * (2 * Pd - s * self.dd)
+        return sq.clamp(min=1e-30).sqrt()
+
+
 def pair_distances(P: torch.Tensor) -> torch.Tensor:
     """Pairwise distances of the 5 joint centres, i < j: (..., 10)."""
     i, j = torch.triu_indices(5, 5, 1)
@@ -182,13 +202,17 @@ class Connection:
         fk = tc.forward_kinematics(self.model, q, torch.cat((z, w), -1))
         L = self.links
         R, p = fk.R[..., L, :, :], fk.p[..., L, :]
-        Ls = angular_momentum(self.M, R, p, fk.v[..., L, :], fk.w[..., L, :])
-        u = (R @ self.mc[..., None])[..., 0]
-        mp = self.mass[:, None] * p
-        outer = mp[..., :, None] * p[..., None, :] + p[..., :, None] * u[..., None, :] + u[..., :, None] * p[..., None, :]
-        trace = ((mp + 2 * u) * p).sum((-1, -2))
-        E = torch.eye(3, dtype=r.dtype, device=r.device)
-        G = (R @ self.Ibar @ R.transpose(-1, -2) - outer).sum(-3) + trace[..., None, None] * E
+        # products with the constant per-body inertias and sums over bodies as einsums (batched matmuls)
+        h = torch.einsum("kij,...kj->...ki", self.M, fk.twist[..., L, :])  # body momenta [f; n]
+        f = torch.einsum("...kij,...kj->...ki", R, h[..., :3])
+        n = torch.einsum("...kij,...kj->...ki", R, h[..., 3:])
+        Ls = (n + torch.linalg.cross(p, f, dim=-1)).sum(-2)
+        u = torch.einsum("...kij,kj->...ki", R, self.mc)
+        RIR = torch.einsum("...kil,...kml->...im", torch.einsum("...kij,kjl->...kil", R, self.Ibar), R)
+        A = self.mass[:, None] * p + u
+        S = torch.einsum("...ki,...kj->...ij", A, p) + torch.einsum("...ki,...kj->...ij", p, u)
+        trace = ((A + u) * p).sum((-1, -2))
+        G = RIR - S + trace[..., None, None] * torch.eye(3, dtype=r.dtype, device=r.device)
         psi1 = -torch.linalg.solve(G, Ls[..., None])[..., 0]
         return dict(q=q, w=w, dw=dw, psi1=psi1, G=G, P=p, ee=fk.p[..., self.ee, :])
 
@@ -272,6 +296,7 @@ class ArmProblem:
                               start=torch.zeros(12, dtype=dtype), end=None, start_zero_derivs=2,
                               end_zero_derivs=2, dtype=dtype)
         self.segs = torch.tensor(hoop_segments(), dtype=dtype)
+        self.seg_dist = SegmentDistances(self.segs[:, 0], self.segs[:, 1])
         self.set_grid(N)
 
     def set_grid(self, N: int):
@@ -324,9 +349,9 @@ class ArmProblem:
         steps = magnus4(psi[:, :-1], psi[:, 1:], dpsi[:, :-1], dpsi[:, 1:], self.dt)
         I = torch.eye(3, dtype=self.dtype).expand(psi.shape[0], 1, 3, 3)
         R1 = torch.cat((I, prefix_products(steps)), -3)
-        P = (R1[..., None, :, :] @ c["P"][..., None])[..., 0]
+        P = torch.einsum("...ij,...kj->...ki", R1, c["P"])  # world joint centres
         ee = (R1 @ c["ee"][..., None])[..., 0]
-        dobs = segment_distance(P[..., 1:, :], self.segs[:, 0], self.segs[:, 1])
+        dobs = self.seg_dist(P[..., 1:, :])
         return dict(R1=R1, r=q0[..., 3:], qd=qd, qdd=qdd, tau=tau, P=P, ee=ee, dobs=dobs,
                     dself=pair_distances(P))
 
@@ -375,7 +400,8 @@ def unwrap_rotvecs(r: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------------
-def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters: int, verbose=True):
+def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters: int, verbose=True,
+                inner: str = "lbfgs"):
     """One stage: penalty method or augmented Lagrangian (L-BFGS inner solves) over every start as one
     batch; returns the result and the best start (feasible with least cost, else least violation)."""
     def show(it, rec):
@@ -386,7 +412,7 @@ def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters:
     solver = penalty_method if method == "penalty" else augmented_lagrangian
     kw = dict(weight0=weights) if method == "penalty" else dict(rho0=weights)
     res = solver(prob.fun, prob.params(), batch_shape=(B,), tol=1e-3, max_outer=outer, inner_iters=iters,
-                 progress=False, callback=show, growth=10.0, **kw)
+                 progress=False, callback=show, growth=10.0, inner=inner, **kw)
     best = int(torch.argmin(torch.where(res.converged, res.cost, 1e6 + res.violation)))
     return res, best
 
@@ -556,6 +582,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stage1-outer", type=int, default=12, help="penalty updates in stage 1")
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per outer iteration")
+    ap.add_argument("--stage1-N", type=int, default=200, help="time steps in stage 1 (samples: N + 1)")
+    ap.add_argument("--stage2-outer", type=int, default=10, help="augmented-Lagrangian updates in stage 2 (0: skip)")
+    ap.add_argument("--final-outer", type=int, default=10, help="augmented-Lagrangian updates in stage 3")
     ap.add_argument("--init-shape", default=None,
                     help="start from saved shape control points (.pt) and run only the final stage")
     ap.add_argument("--save-shape", default=None, help="save the solved shape control points (.pt)")
@@ -565,49 +594,55 @@ def main(argv=None):
     ap.add_argument("--no-mujoco", action="store_true")
     ap.add_argument("--no-progress", action="store_true", help="do not print the outer iterations")
     ap.add_argument("--strict", action="store_true", help="exit 1 if a constraint is not met")
+    ap.add_argument("--inner", choices=("lbfgs", "batched_lbfgs"), default="lbfgs",
+                    help="inner solver: torch's L-BFGS on the sum of the starts, or one L-BFGS per start")
+    ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2: both cores)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
+    print(f"torch threads: {torch.get_num_threads()}", flush=True)
     torch.manual_seed(args.seed)
     verbose = not args.no_progress
     if args.quick and args.init_shape is None:
         args.init_shape = SHAPE_PATH
-    final_outer, final_iters = (2, 40) if args.quick else (10, args.iters)
+    final_outer, final_iters = (2, 40) if args.quick else (args.final_outer, args.iters)
 
     model = build_model()
     timings, iters = {}, {}
-    t_solve = time.perf_counter()
+    t_solve, c_solve = time.perf_counter(), time.process_time()
+
+    def run_stage(name, prob, method, weights, outer, n_iters):
+        t0, c0 = time.perf_counter(), time.process_time()
+        res, best = solve_stage(prob, method, weights, outer, n_iters, verbose, args.inner)
+        timings[name] = (time.perf_counter() - t0, time.process_time() - c0)
+        iters[name] = (res.n_outer, res.n_evals)
+        print(f"{name}: {timings[name][0]:.1f} s, best start {best}, violation {float(res.violation[best]):.3g}",
+              flush=True)
+        return prob.state(best)
+
     if args.init_shape is None:
-        prob = ArmProblem(model, N=200, batch=args.starts)
+        prob = ArmProblem(model, N=args.stage1_N, batch=args.starts)
         tf = np.linspace(0.0, T_END, 801)
         rng = np.random.default_rng(args.seed)
         prob.set_shape(tf, np.stack([initial_shape(tf, rng) for _ in range(args.starts)]))
-        print(f"stage 1: penalty + L-BFGS, {args.starts} random starts, 201 samples", flush=True)
-        t0 = time.perf_counter()
-        res, best = solve_stage(prob, "penalty", W_STAGE1, args.stage1_outer, args.iters, verbose)
-        timings["stage 1"], iters["stage 1"] = time.perf_counter() - t0, (res.n_outer, res.n_evals)
-        st = prob.state(best)
-        print(f"stage 1: {timings['stage 1']:.1f} s, best start {best}, violation {float(res.violation[best]):.3g}")
-        prob = ArmProblem(model, N=200, batch=2)
-        prob.load_state(st, perturb=1e-3, seed=args.seed)
-        print("stage 2: augmented Lagrangian from the best start (+ a perturbed copy), 201 samples", flush=True)
-        t0 = time.perf_counter()
-        res, best = solve_stage(prob, "al", W_POLISH, 10, args.iters, verbose)
-        timings["stage 2"], iters["stage 2"] = time.perf_counter() - t0, (res.n_outer, res.n_evals)
-        st = prob.state(best)
-        print(f"stage 2: {timings['stage 2']:.1f} s, best start {best}, violation {float(res.violation[best]):.3g}")
+        print(f"stage 1: penalty + L-BFGS, {args.starts} random starts, {args.stage1_N + 1} samples", flush=True)
+        st = run_stage("stage 1", prob, "penalty", W_STAGE1, args.stage1_outer, args.iters)
+        if args.stage2_outer > 0:
+            prob = ArmProblem(model, N=200, batch=2)
+            prob.load_state(st, perturb=1e-3, seed=args.seed)
+            print("stage 2: augmented Lagrangian from the best start (+ a perturbed copy), 201 samples", flush=True)
+            st = run_stage("stage 2", prob, "al", W_POLISH, args.stage2_outer, args.iters)
     else:
         st = torch.load(args.init_shape)
         print(f"initial shape from {args.init_shape}")
     prob = ArmProblem(model, n_ctrl=int(st["n_ctrl"]), N=400, batch=1)
     prob.load_state(st)
     print("stage 3: augmented Lagrangian, 401 samples", flush=True)
-    t0 = time.perf_counter()
-    res, best = solve_stage(prob, "al", W_POLISH, final_outer, final_iters, verbose)
-    timings["stage 3"], iters["stage 3"] = time.perf_counter() - t0, (res.n_outer, res.n_evals)
-    solve_time = time.perf_counter() - t_solve
+    run_stage("stage 3", prob, "al", W_POLISH, final_outer, final_iters)
+    solve_time, solve_cpu = time.perf_counter() - t_solve, time.process_time() - c_solve
     for k, v in timings.items():
-        print(f"{k}: {v:.1f} s, {iters[k][0]} outer iterations, {iters[k][1]} objective evaluations")
-    print(f"solve time {solve_time:.1f} s")
+        print(f"{k}: {v[0]:.1f} s wall, {v[1]:.1f} s CPU, {iters[k][0]} outer iterations, {iters[k][1]} objective "
+              "evaluations")
+    print(f"solve time {solve_time:.1f} s wall, {solve_cpu:.1f} s CPU ({torch.get_num_threads()} threads)")
     if args.save_shape:
         torch.save(prob.state(0), args.save_shape)
         print(f"saved shape control points to {args.save_shape}")

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from torch_cmtm.optim import augmented_lagrangian, penalty_method
+from torch_cmtm.optim import augmented_lagrangian, batched_lbfgs, penalty_method
 
 torch.set_num_threads(1)
 D = torch.float64
@@ -20,10 +20,11 @@ def _qp(batch_targets):
     return x, fun, answer
 
 
+@pytest.mark.parametrize("inner", ["lbfgs", "batched_lbfgs"])
 @pytest.mark.parametrize("solver", [penalty_method, augmented_lagrangian])
-def test_qp_active_linear_constraint_batched(solver):
+def test_qp_active_linear_constraint_batched(solver, inner):
     x, fun, answer = _qp([[1.0, 1.0], [0.0, 0.0], [2.0, 0.0], [0.2, 0.3]])
-    res = solver(fun, [x], batch_shape=(4,), tol=1e-8, max_outer=30, progress=False)
+    res = solver(fun, [x], batch_shape=(4,), tol=1e-8, max_outer=30, progress=False, inner=inner)
     assert res.converged.all()
     assert torch.allclose(x.detach(), answer, atol=1e-6)
     assert len(res.history) == res.n_outer and res.history[-1]["violation"].shape == (4,)
@@ -38,8 +39,9 @@ def test_al_multiplier_is_kkt():
     # KKT for the active problem: 2 (x - a) + lam (1, 1) = 0 -> lam = 1
 
 
+@pytest.mark.parametrize("inner", ["lbfgs", "batched_lbfgs"])
 @pytest.mark.parametrize("solver", [penalty_method, augmented_lagrangian])
-def test_rosenbrock_in_disk(solver):
+def test_rosenbrock_in_disk(solver, inner):
     """min (1-x)^2 + 100 (y - x^2)^2 s.t. x^2 + y^2 <= r^2. For r = 1 the optimum is on the circle near
     (0.7864, 0.6177) (known reference); for r = 2 it is the unconstrained (1, 1)."""
     r = torch.tensor([1.0, 2.0], dtype=D)
@@ -50,7 +52,7 @@ def test_rosenbrock_in_disk(solver):
         f = (1 - x) ** 2 + 100 * (y - x * x) ** 2
         return f, {"disk": (xy.square().sum(-1) - r * r)[:, None]}
 
-    res = solver(fun, [xy], batch_shape=(2,), tol=1e-9, max_outer=40, progress=False)
+    res = solver(fun, [xy], batch_shape=(2,), tol=1e-9, max_outer=40, progress=False, inner=inner)
     assert res.converged.all()
     sol = xy.detach()
     assert torch.allclose(sol[1], torch.ones(2, dtype=D), atol=1e-5)
@@ -92,3 +94,49 @@ def test_bad_input():
         penalty_method(lambda: (x.sum(-1), {}), [x], batch_shape=(2,), growth=0.5, progress=False)
     with pytest.raises(ValueError, match="batch_shape"):
         augmented_lagrangian(lambda: (x.sum(-1), {}), [x], batch_shape=(3,), progress=False)
+    with pytest.raises(ValueError, match="inner must be"):
+        penalty_method(lambda: (x.sum(-1), {}), [x], batch_shape=(2,), progress=False, inner="adam")
+    with pytest.raises(ValueError, match="merit_fn"):
+        batched_lbfgs(lambda: x.sum(), [x], batch_shape=(2,))
+
+
+def _rosenbrock(x, scale):
+    return scale * ((1 - x[..., :-1]) ** 2 + 100 * (x[..., 1:] - x[..., :-1] ** 2) ** 2).sum(-1)
+
+
+def test_batched_lbfgs_problems_of_different_scales():
+    """Rosenbrock in 10-D scaled by 1 ... 1e6, four problems in one batch: each converges to (1, ..., 1)
+    (torch's L-BFGS on the sum stalls on the small-scale ones: one step length for all), and each gets
+    exactly the iterates it would get alone (no coupling between the problems)."""
+    scale = torch.tensor([1.0, 1e2, 1e4, 1e6], dtype=D)
+    x = torch.full((4, 10), -1.2, dtype=D, requires_grad=True)
+    f, n = batched_lbfgs(lambda: _rosenbrock(x, scale), [x], (4,), max_iter=500)
+    assert n < 200
+    assert torch.allclose(x.detach(), torch.ones(4, 10, dtype=D), atol=1e-8, rtol=0)
+    assert (f <= 1e-16 * scale).all()
+    for b in range(4):
+        xb = torch.full((1, 10), -1.2, dtype=D, requires_grad=True)
+        batched_lbfgs(lambda: _rosenbrock(xb, scale[b:b + 1]), [xb], (1,), max_iter=500)
+        assert torch.equal(xb.detach()[0], x.detach()[b])
+
+
+def test_batched_lbfgs_done_and_several_params():
+    """Problems marked done do not move; several parameter tensors with a 2-D batch shape."""
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(2, 3, 5, 5, dtype=D, generator=g)
+    H = A @ A.transpose(-1, -2) + torch.eye(5, dtype=D)
+    c = torch.randn(2, 3, 5, dtype=D, generator=g)
+    u = torch.zeros(2, 3, 2, dtype=D, requires_grad=True)
+    v = torch.zeros(2, 3, 3, dtype=D, requires_grad=True)
+    done = torch.zeros(2, 3, dtype=torch.bool)
+    done[1, 2] = True
+
+    def quad():
+        z = torch.cat((u, v), -1)
+        return 0.5 * (z[..., None, :] @ H @ z[..., :, None])[..., 0, 0] - (c * z).sum(-1)
+
+    batched_lbfgs(quad, [u, v], (2, 3), max_iter=100, done=done)
+    z = torch.cat((u, v), -1).detach()
+    zstar = torch.linalg.solve(H, c[..., None])[..., 0]
+    assert torch.allclose(z[~done], zstar[~done], atol=1e-9)
+    assert (z[1, 2] == 0).all()

@@ -13,7 +13,9 @@ Problem interface (kept deliberately small)::
 ``batch_shape``: the problems are independent, each has its own penalty weights / multipliers and stops
 on its own once every constraint holds to ``tol`` (its terms are then detached, so L-BFGS, which is
 restarted at every outer iteration, leaves it where it is). The inner solver is
-``torch.optim.LBFGS(line_search_fn="strong_wolfe")`` on the sum over the active problems.
+``torch.optim.LBFGS(line_search_fn="strong_wolfe")`` on the sum over the active problems
+(``inner="lbfgs"``), or :func:`batched_lbfgs` (``inner="batched_lbfgs"``): one L-BFGS per problem, with
+its own curvature pairs and step lengths, all evaluated in one batch.
 
 Penalty method: ``P = f + sum_c w_c sum relu(g_c)^2``; after each inner solve, ``w_c *= growth`` for the
 groups still violated. Augmented Lagrangian (PHR for inequalities):
@@ -29,7 +31,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 import torch
 from torch import nn
 
-__all__ = ["OptimResult", "penalty_method", "augmented_lagrangian"]
+__all__ = ["OptimResult", "penalty_method", "augmented_lagrangian", "batched_lbfgs"]
 
 Fun = Callable[[], Tuple[Optional[torch.Tensor], Dict[str, torch.Tensor]]]
 
@@ -89,6 +91,13 @@ def _check_initial(w0, growth, who, name):
                          f"got {w0!r}, {growth!r}")
 
 
+def _check_inner(inner: str, who: str) -> str:
+    if inner not in ("lbfgs", "batched_lbfgs"):
+        raise ValueError(f"{who}: inner must be 'lbfgs' (torch.optim.LBFGS on the sum of the problems) or "
+                         f"'batched_lbfgs' (one L-BFGS per problem, see batched_lbfgs), got {inner!r}")
+    return inner
+
+
 def _initial(w0, name) -> float:
     if isinstance(w0, dict):
         if name not in w0:
@@ -97,8 +106,140 @@ def _initial(w0, name) -> float:
     return float(w0)
 
 
+def batched_lbfgs(merit_fn: Callable[[], torch.Tensor], params, batch_shape: Sequence[int] = (),
+                  max_iter: int = 100, history_size: int = 20, done: Optional[torch.Tensor] = None,
+                  tolerance_grad: float = 1e-10, tolerance_change: float = 1e-14, c1: float = 1e-4,
+                  c2: float = 0.9, max_ls: int = 25) -> Tuple[torch.Tensor, int]:
+    """One L-BFGS per independent problem, evaluated in lock-step as one batch.
+
+    ``merit_fn()`` returns the per-problem objective ``(*batch,)`` of the current ``params`` (leaf tensors
+    whose leading dims are ``batch_shape``; problem b's value must depend on problem b's slice only).
+    Unlike ``torch.optim.LBFGS`` on the sum, every problem keeps its own curvature pairs, search direction
+    and step length (a weak-Wolfe bracketing line search: Armijo ``f <= f0 + c1 t g.d``, curvature
+    ``g_t.d >= c2 g.d``, bisection once bracketed), so problems of very different scales (e.g. penalty
+    weights grown differently) do not hold each other back; each call of ``merit_fn`` evaluates every
+    problem at its own trial point. A problem stops after ``max_iter`` accepted steps, when
+    ``max |g| <= tolerance_grad``, when a step changes ``x`` by less than ``tolerance_change`` (max norm), or
+    when its line search fails ``max_ls`` times; ``done`` (*batch,) marks problems not to move.
+    Returns the per-problem final objective (detached) and the number of ``merit_fn`` evaluations.
+    """
+    params = _params_list(params)
+    batch_shape = torch.Size(batch_shape)
+    nb = len(batch_shape)
+    B = batch_shape.numel()
+    sizes = [p[(0,) * nb].numel() for p in params]
+
+    def get_x():
+        return torch.cat([p.detach().reshape(B, -1) for p in params], 1)
+
+    def set_x(x):
+        with torch.no_grad():
+            off = 0
+            for p, n in zip(params, sizes):
+                p.copy_(x[:, off:off + n].reshape(p.shape))
+                off += n
+
+    n_evals = [0]
+
+    def evaluate(x):
+        set_x(x)
+        for p in params:
+            p.grad = None
+        with torch.enable_grad():
+            f = merit_fn()
+            if tuple(f.shape) != tuple(batch_shape):
+                raise ValueError(f"batched_lbfgs: merit_fn() must return shape {tuple(batch_shape)}, "
+                                 f"got {tuple(f.shape)}")
+            f.sum().backward()
+        n_evals[0] += 1
+        g = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(B, -1) for p in params], 1)
+        return f.detach().reshape(B), g
+
+    x = get_x()
+    dt = x.dtype
+    stop = torch.zeros(B, dtype=torch.bool, device=x.device) if done is None else done.reshape(B).clone()
+    f, g = evaluate(x)
+    m = history_size
+    S = x.new_zeros(B, m, x.shape[1])
+    Y = x.new_zeros(B, m, x.shape[1])
+    rho = x.new_zeros(B, m)  # 0 marks an empty slot
+    n_iter = torch.zeros(B, dtype=torch.long, device=x.device)
+    stop |= ~torch.isfinite(f) | (g.abs().amax(1) <= tolerance_grad)
+
+    def direction(g):
+        q = g.clone()
+        alpha = x.new_zeros(B, m)
+        for i in range(m - 1, -1, -1):  # newest last
+            alpha[:, i] = rho[:, i] * (S[:, i] * q).sum(1)
+            q -= alpha[:, i, None] * Y[:, i]
+        ys, yy = (S[:, -1] * Y[:, -1]).sum(1), (Y[:, -1] * Y[:, -1]).sum(1)
+        gamma = torch.where(rho[:, -1] > 0, ys / yy.clamp(min=torch.finfo(dt).tiny), torch.ones_like(ys))
+        r = gamma[:, None] * q
+        for i in range(m):
+            beta = rho[:, i] * (Y[:, i] * r).sum(1)
+            r += S[:, i] * (alpha[:, i] - beta)[:, None]
+        return -r
+
+    d = -g
+    t = torch.minimum(torch.ones_like(f), 1.0 / g.abs().sum(1).clamp(min=torch.finfo(dt).tiny))
+    lo, hi = torch.zeros_like(t), torch.full_like(t, float("inf"))
+    gd0 = (g * d).sum(1)
+    n_ls = torch.zeros(B, dtype=torch.long, device=x.device)
+    while not bool(stop.all()):
+        xt = torch.where(stop[:, None], x, x + t[:, None] * d)
+        ft, gt = evaluate(xt)
+        gdt = (gt * d).sum(1)
+        armijo = torch.isfinite(ft) & (ft <= f + c1 * t * gd0)
+        curv = gdt >= c2 * gd0
+        acc = ~stop & armijo & curv
+        # line search bookkeeping for the others: shrink on Armijo failure, grow (or bisect) on curvature
+        shrink = ~stop & ~armijo
+        grow = ~stop & armijo & ~curv
+        hi = torch.where(shrink, t, hi)
+        lo = torch.where(grow, t, lo)
+        t_next = torch.where(torch.isinf(hi), 2.0 * t, 0.5 * (lo + hi))
+        n_ls = n_ls + (shrink | grow)
+        # accepted: new curvature pair, new direction
+        s_, y_ = xt - x, gt - g
+        ys = (s_ * y_).sum(1)
+        push = acc & (ys > 1e-10 * s_.norm(dim=1) * y_.norm(dim=1))
+        if bool(push.any()):
+            S = torch.where(push[:, None, None], torch.cat((S[:, 1:], s_[:, None]), 1), S)
+            Y = torch.where(push[:, None, None], torch.cat((Y[:, 1:], y_[:, None]), 1), Y)
+            rho = torch.where(push[:, None], torch.cat((rho[:, 1:], 1.0 / torch.where(push, ys, 1.0)[:, None]), 1),
+                              rho)
+        moved = s_.abs().amax(1)
+        x = torch.where(acc[:, None], xt, x)
+        f = torch.where(acc, ft, f)
+        g = torch.where(acc[:, None], gt, g)
+        n_iter = n_iter + acc
+        # failed line searches stop at the best Armijo point found (or where they are)
+        fail = ~stop & ~acc & (n_ls >= max_ls)
+        take = fail & armijo
+        x = torch.where(take[:, None], xt, x)
+        f = torch.where(take, ft, f)
+        g = torch.where(take[:, None], gt, g)
+        stop = stop | fail | (acc & ((n_iter >= max_iter) | (g.abs().amax(1) <= tolerance_grad)
+                                     | (moved <= tolerance_change)))
+        if bool(acc.any()):
+            dn = direction(g)
+            d = torch.where(acc[:, None], dn, d)
+            gd_new = (g * d).sum(1)
+            # not a descent direction (numerical trouble): restart from the gradient
+            bad = acc & ~(gd_new < 0)
+            d = torch.where(bad[:, None], -g, d)
+            gd0 = torch.where(acc, (g * d).sum(1), gd0)
+            t_next = torch.where(acc, torch.ones_like(t), t_next)
+            lo = torch.where(acc, torch.zeros_like(lo), lo)
+            hi = torch.where(acc, torch.full_like(hi, float("inf")), hi)
+            n_ls = torch.where(acc, torch.zeros_like(n_ls), n_ls)
+        t = t_next
+    set_x(x)
+    return f.reshape(batch_shape), n_evals[0]
+
+
 def _run(fun: Fun, params, batch_shape, merit, update, state, tol, max_outer, inner_iters, history_size,
-         progress, desc, callback):
+         progress, desc, callback, inner="lbfgs"):
     params = _params_list(params)
     batch_shape = torch.Size(batch_shape)
     for p in params:
@@ -118,20 +259,28 @@ def _run(fun: Fun, params, batch_shape, merit, update, state, tol, max_outer, in
     for it in range(max_outer):
         if not bool(active.any()):
             break
-        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=inner_iters, history_size=history_size,
-                                line_search_fn="strong_wolfe", tolerance_grad=1e-10, tolerance_change=1e-14)
         act = active.to(params[0].dtype)
+        if inner == "batched_lbfgs":
+            def per_problem():
+                c, g = _evaluate(fun, batch_shape)
+                return merit(c, g, state) * act
 
-        def closure():
-            opt.zero_grad()
-            c, g = _evaluate(fun, batch_shape)
-            n_evals[0] += 1
-            per = merit(c, g, state)  # (*batch,)
-            total = (per * act).sum()
-            total.backward()
-            return total
+            n_evals[0] += batched_lbfgs(per_problem, params, batch_shape, max_iter=inner_iters,
+                                        history_size=history_size, done=~active)[1]
+        else:
+            opt = torch.optim.LBFGS(params, lr=1.0, max_iter=inner_iters, history_size=history_size,
+                                    line_search_fn="strong_wolfe", tolerance_grad=1e-10, tolerance_change=1e-14)
 
-        opt.step(closure)
+            def closure():
+                opt.zero_grad()
+                c, g = _evaluate(fun, batch_shape)
+                n_evals[0] += 1
+                per = merit(c, g, state)  # (*batch,)
+                total = (per * act).sum()
+                total.backward()
+                return total
+
+            opt.step(closure)
         with torch.no_grad():
             cost, cons = _evaluate(fun, batch_shape)
             viols, worst = _viol(cons)
@@ -155,12 +304,13 @@ def _run(fun: Fun, params, batch_shape, merit, update, state, tol, max_outer, in
 
 def penalty_method(fun: Fun, params, batch_shape: Sequence[int] = (), weight0: float = 1.0, growth: float = 10.0,
                    max_weight: float = 1e10, tol: float = 1e-3, max_outer: int = 20, inner_iters: int = 100,
-                   history_size: int = 20, progress: bool = True, callback=None) -> OptimResult:
+                   history_size: int = 20, progress: bool = True, callback=None, inner: str = "lbfgs") -> OptimResult:
     """Quadratic penalty method with L-BFGS inner solves and an increasing penalty schedule.
 
     Minimises ``f + sum_c w_c sum relu(g_c)^2`` with per-problem, per-group weights ``w_c`` (*batch,)
     starting at ``weight0`` (a float, or a dict name -> float per constraint group) and multiplied by ``growth`` (capped at ``max_weight``) while group ``c`` of
     that problem is violated by more than ``tol``. Stops per problem when every ``g <= tol``.
+    ``inner``: ``"lbfgs"`` (``torch.optim.LBFGS`` on the sum) or ``"batched_lbfgs"`` (:func:`batched_lbfgs`).
     """
     _check_initial(weight0, growth, "penalty_method", "weight0")
     state = {"w": {}}
@@ -179,18 +329,19 @@ def penalty_method(fun: Fun, params, batch_shape: Sequence[int] = (), weight0: f
             st["w"][k] = torch.where(active & (v > tol), (w * growth).clamp(max=max_weight), w)
 
     return _run(fun, params, batch_shape, merit, update, state, tol, max_outer, inner_iters, history_size,
-                progress, "penalty", callback)
+                progress, "penalty", callback, _check_inner(inner, "penalty_method"))
 
 
 def augmented_lagrangian(fun: Fun, params, batch_shape: Sequence[int] = (), rho0: float = 10.0,
                          growth: float = 10.0, shrink: float = 0.25, max_rho: float = 1e10, tol: float = 1e-3,
                          max_outer: int = 20, inner_iters: int = 100, history_size: int = 20,
-                         progress: bool = True, callback=None) -> OptimResult:
+                         progress: bool = True, callback=None, inner: str = "lbfgs") -> OptimResult:
     """Augmented Lagrangian (PHR) for ``g <= 0`` with L-BFGS inner solves.
 
     Per problem and group (``rho0``: a float or a dict name -> float): multipliers ``lam`` (*batch, m) from 0, ``lam <- relu(lam + rho g)`` after each
     inner solve; ``rho`` (*batch,) multiplied by ``growth`` when the group's worst violation is not below
-    ``shrink`` times the previous one. ``history[i]["weight"]`` holds ``rho``.
+    ``shrink`` times the previous one. ``history[i]["weight"]`` holds ``rho``. ``inner`` as for
+    :func:`penalty_method`.
     """
     _check_initial(rho0, growth, "augmented_lagrangian", "rho0")
     state = {"w": {}, "lam": {}, "prev": {}}
@@ -217,4 +368,4 @@ def augmented_lagrangian(fun: Fun, params, batch_shape: Sequence[int] = (), rho0
             st["prev"][k] = torch.where(active, v, prev)
 
     return _run(fun, params, batch_shape, merit, update, state, tol, max_outer, inner_iters, history_size,
-                progress, "aug-lagrangian", callback)
+                progress, "aug-lagrangian", callback, _check_inner(inner, "augmented_lagrangian"))

@@ -108,13 +108,21 @@ def link_states(model: Model, bs: BodyStates):
     """Link frames from body states: every link is a fixed frame ``(link_p, link_R)`` of its body.
 
     Returns R (..., L, 3, 3), p (..., L, 3) in the world and v, a (..., L, 6) in the link frame.
+    The constant link frames are applied by ``einsum`` (one batched product per quantity over the links)
+    rather than broadcast 3x3 matmuls: the same numbers, a fraction of the time under autograd.
     """
     idx = torch.as_tensor(model.link_body, device=bs.R.device)
     Rb, pb = bs.R.index_select(-3, idx), bs.p.index_select(-2, idx)
     vb, ab = bs.v.index_select(-2, idx), bs.a.index_select(-2, idx)
     Rl, pl = model.link_R, model.link_p
-    R = Rb @ Rl
-    p = pb + (Rb @ pl[..., None])[..., 0]
-    v = inv_transform_motion(Rl, pl, vb)
-    a = inv_transform_motion(Rl, pl, ab)
-    return R, p, v, a
+    R = torch.einsum("...lij,ljk->...lik", Rb, Rl)
+    p = pb + torch.einsum("...lij,lj->...li", Rb, pl)
+    return R, p, _to_link_frame(Rl, pl, vb), _to_link_frame(Rl, pl, ab)
+
+
+def _to_link_frame(Rl: torch.Tensor, pl: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``A(pl, Rl)^-1 x`` for constant link frames ``Rl (L, 3, 3)``, ``pl (L, 3)`` and body-frame motions
+    ``x (..., L, 6)`` (:func:`torch_cmtm.spatial.inv_transform_motion` with the products as einsums)."""
+    w = x[..., 3:]
+    lin = x[..., :3] - torch.linalg.cross(pl.expand_as(w), w, dim=-1)
+    return torch.cat((torch.einsum("lji,...lj->...li", Rl, lin), torch.einsum("lji,...lj->...li", Rl, w)), -1)
