@@ -210,6 +210,21 @@ def test_magnus_matches_fine_reference(model):
     assert err200 / err400 > 10.0 and err400 / err800 > 10.0, (err200, err400, err800)
 
 
+def test_hot_loop_takes_the_cpp_path(model, monkeypatch):
+    """One objective evaluation of the optimiser (forward and backward) runs torch_cmtm's C++ kernels and
+    analytic backward only: the pure-torch recursions are made to raise (tests/fastpath.py)."""
+    if not tc._cpp.available():
+        pytest.skip("C++ extension not available")
+    from fastpath import forbid_torch_recursion
+    prob = _random_shape_problem(model, N=40)
+    forbid_torch_recursion(monkeypatch)
+    cost, g = prob.fun()
+    loss = cost.sum() + sum(torch.relu(v).square().sum() for v in g.values())
+    loss.backward()
+    for p in prob.params():
+        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().max() > 0
+
+
 def test_bad_grid_raises(model):
     with pytest.raises(ValueError, match="N must be even"):
         sa.ArmProblem(model, N=201)

@@ -106,6 +106,27 @@ def _initial(w0, name) -> float:
     return float(w0)
 
 
+def _next_step(t, lo, hi, f0, gd0, ft, gdt, shrink):
+    """Trial step after a rejected one (vectorised over problems). Armijo failed (``shrink``): the minimiser
+    of the quadratic through ``f0, gd0`` at 0 and ``ft`` at ``t``, kept inside the bracket (at least 10 %
+    from its ends). Curvature failed: with no upper bound yet, the zero of the secant of the directional
+    derivative, between 2 t and 10 t; once bracketed, the same secant kept inside the bracket."""
+    tiny = torch.finfo(t.dtype).tiny
+    bracket = torch.isfinite(hi)
+    width = torch.where(bracket, hi - lo, t)
+    lo_s, hi_s = lo + 0.1 * width, torch.where(bracket, hi - 0.1 * width, 10.0 * t)
+    # quadratic interpolation (Armijo failure: ft - f0 - gd0 t > 0)
+    den = 2.0 * (ft - f0 - gd0 * t)
+    tq = torch.where(torch.isfinite(ft) & (den > tiny), -gd0 * t * t / den.clamp(min=tiny), 0.5 * t)
+    tq = torch.minimum(torch.maximum(tq, torch.where(lo > 0, lo_s, 0.1 * t)), torch.where(lo > 0, hi_s, 0.5 * t))
+    # secant of the directional derivative (curvature failure: gdt < c2 gd0 < 0)
+    dd = gdt - gd0
+    ts = torch.where(dd > tiny, t * gd0.abs() / dd.clamp(min=tiny), 4.0 * t)
+    ts = torch.where(bracket, torch.minimum(torch.maximum(ts, lo_s), hi_s),
+                     torch.minimum(torch.maximum(ts, 2.0 * t), 10.0 * t))
+    return torch.where(shrink, tq, ts)
+
+
 def batched_lbfgs(merit_fn: Callable[[], torch.Tensor], params, batch_shape: Sequence[int] = (),
                   max_iter: int = 100, history_size: int = 20, done: Optional[torch.Tensor] = None,
                   tolerance_grad: float = 1e-10, tolerance_change: float = 1e-14, c1: float = 1e-4,
@@ -192,12 +213,12 @@ def batched_lbfgs(merit_fn: Callable[[], torch.Tensor], params, batch_shape: Seq
         armijo = torch.isfinite(ft) & (ft <= f + c1 * t * gd0)
         curv = gdt >= c2 * gd0
         acc = ~stop & armijo & curv
-        # line search bookkeeping for the others: shrink on Armijo failure, grow (or bisect) on curvature
+        # line search bookkeeping for the others: shrink on Armijo failure, grow on the curvature condition
         shrink = ~stop & ~armijo
         grow = ~stop & armijo & ~curv
         hi = torch.where(shrink, t, hi)
         lo = torch.where(grow, t, lo)
-        t_next = torch.where(torch.isinf(hi), 2.0 * t, 0.5 * (lo + hi))
+        t_next = _next_step(t, lo, hi, f, gd0, ft, gdt, shrink)
         n_ls = n_ls + (shrink | grow)
         # accepted: new curvature pair, new direction
         s_, y_ = xt - x, gt - g
