@@ -104,20 +104,59 @@ def body_states(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tens
                       st(vps, -2), st(aps, -2))
 
 
+def _link_plan(model: Model, device):
+    """Which links sit at their body's frame (``link_R = E``, ``link_p = 0``: their states are the body's)
+    and which need the transform; cached on the model per (link frame tensors, device)."""
+    key = (id(model.link_R), id(model.link_p), str(device))
+    cached = model.__dict__.get("_link_plan")
+    if cached is not None and cached[0] == key and cached[1] is model.link_R and cached[2] is model.link_p:
+        return cached[3]
+    eye = torch.eye(3, dtype=model.link_R.dtype, device=model.link_R.device)
+    same = ((model.link_R == eye).all((-1, -2)) & (model.link_p == 0).all(-1)).tolist()
+    moved = [i for i, s in enumerate(same) if not s]
+    gather, k = [], 0
+    for i, s in enumerate(same):
+        if s:
+            gather.append(model.link_body[i])
+        else:
+            gather.append(model.nb + k)
+            k += 1
+    plan = dict(all_same=not moved, none_same=all(not s for s in same),
+                body=torch.as_tensor(model.link_body, device=device),
+                moved_body=torch.as_tensor([model.link_body[i] for i in moved], dtype=torch.long, device=device),
+                moved=torch.as_tensor(moved, dtype=torch.long, device=model.link_R.device),
+                gather=torch.as_tensor(gather, dtype=torch.long, device=device))
+    model._link_plan = (key, model.link_R, model.link_p, plan)
+    return plan
+
+
 def link_states(model: Model, bs: BodyStates):
     """Link frames from body states: every link is a fixed frame ``(link_p, link_R)`` of its body.
 
     Returns R (..., L, 3, 3), p (..., L, 3) in the world and v, a (..., L, 6) in the link frame.
-    The constant link frames are applied by ``einsum`` (one batched product per quantity over the links)
-    rather than broadcast 3x3 matmuls: the same numbers, a fraction of the time under autograd.
+    Links at their body's frame copy the body states; the others are transformed, with the constant
+    link frames applied by ``einsum`` (one batched product per quantity) rather than broadcast 3x3
+    matmuls: the same numbers, a fraction of the time under autograd.
     """
-    idx = torch.as_tensor(model.link_body, device=bs.R.device)
-    Rb, pb = bs.R.index_select(-3, idx), bs.p.index_select(-2, idx)
-    vb, ab = bs.v.index_select(-2, idx), bs.a.index_select(-2, idx)
+    plan = _link_plan(model, bs.R.device)
+    if plan["all_same"]:
+        idx = plan["body"]
+        return bs.R.index_select(-3, idx), bs.p.index_select(-2, idx), bs.v.index_select(-2, idx), \
+            bs.a.index_select(-2, idx)
+    idx = plan["body"] if plan["none_same"] else plan["moved_body"]
     Rl, pl = model.link_R, model.link_p
+    if not plan["none_same"]:
+        Rl, pl = Rl.index_select(0, plan["moved"]), pl.index_select(0, plan["moved"])
+    Rb, pb = bs.R.index_select(-3, idx), bs.p.index_select(-2, idx)
     R = torch.einsum("...lij,ljk->...lik", Rb, Rl)
     p = pb + torch.einsum("...lij,lj->...li", Rb, pl)
-    return R, p, _to_link_frame(Rl, pl, vb), _to_link_frame(Rl, pl, ab)
+    v = _to_link_frame(Rl, pl, bs.v.index_select(-2, idx))
+    a = _to_link_frame(Rl, pl, bs.a.index_select(-2, idx))
+    if plan["none_same"]:
+        return R, p, v, a
+    g = plan["gather"]  # identity links from the bodies, the others from the transformed subset
+    return (torch.cat((bs.R, R), -3).index_select(-3, g), torch.cat((bs.p, p), -2).index_select(-2, g),
+            torch.cat((bs.v, v), -2).index_select(-2, g), torch.cat((bs.a, a), -2).index_select(-2, g))
 
 
 def _to_link_frame(Rl: torch.Tensor, pl: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
