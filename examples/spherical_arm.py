@@ -45,8 +45,12 @@ import os
 import sys
 import time
 
-import numpy as np
-import torch
+# torch's OpenMP threads sleep instead of spinning while they wait: with two threads on a loaded 2-core
+# machine, spinning made a run ~10x slower here (set before torch is imported; an explicit value wins)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
@@ -65,8 +69,8 @@ TAU_BASE, TAU_OTHER = 0.1, 20.0
 CLEARANCE, SELF_DIST = 0.15, 0.1
 VIA_TOL = 1e-3  # m: the via and end points are met to 1 mm
 # optimiser margins: torques 3 % below the limit, clearance 0.5 % and self distance 1 % above it; the
-# via point to 0.5 mm and the end point to 0.05 mm
-MARGINS = dict(tau=0.03, clear=0.005, self=0.01, via=0.5e-3, end=0.5e-4)
+# via and end points to 0.5 mm (the 400-step base orientation is within ~1e-5 of the 4000-step one)
+MARGINS = dict(tau=0.03, clear=0.005, self=0.01, via=0.5e-3, end=0.5e-3)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -401,12 +405,12 @@ def unwrap_rotvecs(r: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------------------
 def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters: int, verbose=True,
-                inner: str = "lbfgs"):
+                inner: str = "batched_lbfgs", label: str = ""):
     """One stage: penalty method or augmented Lagrangian (L-BFGS inner solves) over every start as one
     batch; returns the result and the best start (feasible with least cost, else least violation)."""
     def show(it, rec):
         if verbose:
-            print(f"  outer {it}: t {rec['time']:.0f} s, worst " + ", ".join(
+            print(f"  {label}outer {it}: t {rec['time']:.0f} s, worst " + ", ".join(
                 f"{k} {np.round(v.numpy(), 3).tolist()}" for k, v in rec["violations"].items()), flush=True)
     B = prob.spline.free.shape[0]
     solver = penalty_method if method == "penalty" else augmented_lagrangian
@@ -417,8 +421,37 @@ def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters:
     return res, best
 
 
-W_STAGE1 = dict(via=1.0, end=1e-2, tau_base=1.0, tau_joints=10.0, obstacle=1e3, self=1e3)
-W_POLISH = dict(via=1e2, end=1.0, tau_base=1.0, tau_joints=1e2, obstacle=1e4, self=1e4)
+def stage1_starts(job):
+    """Stage 1 (penalty method, 201 samples by default) for some of the random starts, as one batch; also
+    the body of a worker process. ``job``: dict of start indices, their initial shapes (k, 801, 12) on
+    ``linspace(0, 2, 801)``, N, outer and inner iterations, inner solver, threads, verbose. Returns one
+    dict per start (state, converged, cost, violation) and the stage's counters."""
+    torch.set_num_threads(job["threads"])
+    t0, c0 = time.perf_counter(), time.process_time()
+    prob = ArmProblem(build_model(), N=job["N"], batch=len(job["starts"]))
+    prob.set_shape(np.linspace(0.0, T_END, 801), job["shapes"])
+    label = f"starts {job['starts']}: " if job.get("label") else ""
+    res, _ = solve_stage(prob, "penalty", W_STAGE1, job["outer"], job["iters"], job["verbose"], job["inner"],
+                         label)
+    out = [dict(start=s, state=prob.state(b), converged=bool(res.converged[b]), cost=float(res.cost[b]),
+                violation=float(res.violation[b])) for b, s in enumerate(job["starts"])]
+    return out, dict(outer=res.n_outer, evals=res.n_evals, wall=time.perf_counter() - t0,
+                     cpu=time.process_time() - c0)
+
+
+def run_stage1(jobs):
+    """``stage1_starts`` for every job: in this process for one job, else one spawned process per job
+    (the starts are independent problems: splitting them changes nothing but the wall time)."""
+    if len(jobs) == 1:
+        return [stage1_starts(jobs[0])]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("spawn")) as ex:
+        return list(ex.map(stage1_starts, jobs))
+
+
+W_STAGE1 = dict(via=1.0, end=1.0, tau_base=1.0, tau_joints=10.0, obstacle=1e3, self=1e3)
+W_POLISH = dict(via=1e2, end=1e2, tau_base=1.0, tau_joints=1e2, obstacle=1e4, self=1e4)
 
 
 def constraint_report(model, t, q, qd, qdd, tau=None):
@@ -583,7 +616,7 @@ def main(argv=None):
     ap.add_argument("--stage1-outer", type=int, default=12, help="penalty updates in stage 1")
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per outer iteration")
     ap.add_argument("--stage1-N", type=int, default=200, help="time steps in stage 1 (samples: N + 1)")
-    ap.add_argument("--stage2-outer", type=int, default=10, help="augmented-Lagrangian updates in stage 2 (0: skip)")
+    ap.add_argument("--stage2-outer", type=int, default=0, help="augmented-Lagrangian updates in stage 2 (0: skip)")
     ap.add_argument("--final-outer", type=int, default=10, help="augmented-Lagrangian updates in stage 3")
     ap.add_argument("--final-iters", type=int, default=None, help="L-BFGS iterations per update in stage 3 "
                     "(default: --iters)")
@@ -596,12 +629,15 @@ def main(argv=None):
     ap.add_argument("--no-mujoco", action="store_true")
     ap.add_argument("--no-progress", action="store_true", help="do not print the outer iterations")
     ap.add_argument("--strict", action="store_true", help="exit 1 if a constraint is not met")
-    ap.add_argument("--inner", choices=("lbfgs", "batched_lbfgs"), default="lbfgs",
-                    help="inner solver: torch's L-BFGS on the sum of the starts, or one L-BFGS per start")
+    ap.add_argument("--inner", choices=("lbfgs", "batched_lbfgs"), default="batched_lbfgs",
+                    help="inner solver: one L-BFGS per start (default), or torch's L-BFGS on their sum")
+    ap.add_argument("--workers", type=int, default=2,
+                    help="processes sharing the stage-1 starts (default 2: both cores; 1: all in this process)")
     ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2: both cores)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    print(f"torch threads: {torch.get_num_threads()}", flush=True)
+    print(f"torch threads: {torch.get_num_threads()} (OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}), "
+          f"stage-1 worker processes: {max(1, min(args.workers, args.starts))}", flush=True)
     torch.manual_seed(args.seed)
     verbose = not args.no_progress
     if args.quick and args.init_shape is None:
@@ -623,12 +659,28 @@ def main(argv=None):
         return prob.state(best)
 
     if args.init_shape is None:
-        prob = ArmProblem(model, N=args.stage1_N, batch=args.starts)
         tf = np.linspace(0.0, T_END, 801)
         rng = np.random.default_rng(args.seed)
-        prob.set_shape(tf, np.stack([initial_shape(tf, rng) for _ in range(args.starts)]))
-        print(f"stage 1: penalty + L-BFGS, {args.starts} random starts, {args.stage1_N + 1} samples", flush=True)
-        st = run_stage("stage 1", prob, "penalty", W_STAGE1, args.stage1_outer, args.iters)
+        shapes = np.stack([initial_shape(tf, rng) for _ in range(args.starts)])
+        chunks = np.array_split(np.arange(args.starts), max(1, min(args.workers, args.starts)))
+        jobs = [dict(starts=c.tolist(), shapes=shapes[c], N=args.stage1_N, outer=args.stage1_outer,
+                     iters=args.iters, inner=args.inner, verbose=verbose, label=len(chunks) > 1,
+                     threads=args.threads if len(chunks) == 1 else 1) for c in chunks]
+        where = f"{len(jobs)} worker processes" if len(jobs) > 1 else "this process"
+        print(f"stage 1: penalty + L-BFGS, {args.starts} random starts, {args.stage1_N + 1} samples, in {where}",
+              flush=True)
+        t0, c0 = time.perf_counter(), time.process_time()
+        results = run_stage1(jobs)
+        starts = sorted((r for rs, _ in results for r in rs), key=lambda r: r["start"])
+        best = min(starts, key=lambda r: (not r["converged"], r["cost"] if r["converged"] else r["violation"]))
+        st = best["state"]
+        counters = [c for _, c in results]
+        stage1_parent_cpu = time.process_time() - c0  # the workers' CPU time is added to it below
+        timings["stage 1"] = (time.perf_counter() - t0,
+                              stage1_parent_cpu + (sum(c["cpu"] for c in counters) if len(jobs) > 1 else 0.0))
+        iters["stage 1"] = (max(c["outer"] for c in counters), sum(c["evals"] for c in counters))
+        print(f"stage 1: {timings['stage 1'][0]:.1f} s, violation per start "
+              f"{[round(r['violation'], 4) for r in starts]}, best start {best['start']}", flush=True)
         if args.stage2_outer > 0:
             prob = ArmProblem(model, N=200, batch=2)
             prob.load_state(st, perturb=1e-3, seed=args.seed)
@@ -641,7 +693,9 @@ def main(argv=None):
     prob.load_state(st)
     print("stage 3: augmented Lagrangian, 401 samples", flush=True)
     run_stage("stage 3", prob, "al", W_POLISH, final_outer, final_iters)
-    solve_time, solve_cpu = time.perf_counter() - t_solve, time.process_time() - c_solve
+    solve_time = time.perf_counter() - t_solve
+    solve_cpu = time.process_time() - c_solve + (timings["stage 1"][1] - stage1_parent_cpu
+                                                 if "stage 1" in timings else 0.0)
     for k, v in timings.items():
         print(f"{k}: {v[0]:.1f} s wall, {v[1]:.1f} s CPU, {iters[k][0]} outer iterations, {iters[k][1]} objective "
               "evaluations")
