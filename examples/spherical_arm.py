@@ -25,15 +25,22 @@ i.e. choosing shape loops whose zero-momentum holonomy turns the arm z -> y -> x
 (DESIGN.md: the arm cannot simply swing - its angular momentum must stay ~0 - and no 0.2 m link can
 cross a hoop's centre line, so the joints slide out through the holes, fold, and the folded arm
 reorients by shape changes). The full-coordinate formulation with a penalised base torque stalled at
-0.46 Nm here. The base orientation R_1 is integrated from psi_1 by the 4th-order (two-point Gauss)
-Magnus scheme, its rate psi_1_dot by central differences of the connection; joint torques by
-torch_cmtm's inverse dynamics (Eqs. 18, 31, 36), link positions by its CMTM forward kinematics
-(Eq. 10), gradients by its analytic backward.
+0.46 Nm here.
 
-Three stages (torch_cmtm.optim): (1) penalty method with L-BFGS, several random shape loops as one
-batch, 201 samples; (2) augmented Lagrangian from the best start; (3) augmented Lagrangian on 401
-samples. Inside the optimiser the limits are tightened by small margins so the true ones hold on
-every sample and between samples (a 4001-sample check is printed).
+Evaluation (every term on torch_cmtm's C++ kernels and analytic backward, nothing but the samples):
+G and L_s in closed form from one ``forward_kinematics`` of the shape (Eq. 10); the base rate exactly,
+``psi_1_dot = -G^-1 b_1`` with ``b_1`` the base torque of ``inverse_dynamics`` at zero base
+acceleration (Eqs. 18, 31, 36: the base torque is affine in the base acceleration, and zero along the
+connection), so the residual base torque is round-off; the base orientation R_1 by a 4th-order Magnus
+scheme on the samples' ``(psi_1, psi_1_dot)``; joint torques by ``inverse_dynamics``; distances to the
+cylinder centre lines by inner products with the segments (:class:`SegmentDistances`).
+
+Stages (torch_cmtm.optim, ``inner="batched_lbfgs"``: one L-BFGS per start, so starts of different
+penalty scales do not slow each other down): (1) penalty method from random shape loops, 201 samples,
+the starts split over two worker processes (both cores); (2, off by default) augmented Lagrangian on
+201 samples; (3) augmented Lagrangian from the best start on 401 samples. Inside the optimiser the
+limits are tightened by small margins so the true ones hold on every sample and between samples (a
+4001-sample check is printed).
 
     python examples/spherical_arm.py --out traj.npz --fig-dir figs
 """
@@ -44,6 +51,7 @@ import math
 import os
 import sys
 import time
+from typing import NamedTuple
 
 # torch's OpenMP threads sleep instead of spinning while they wait: with two threads on a loaded 2-core
 # machine, spinning made a run ~10x slower here (set before torch is imported; an explicit value wins)
@@ -404,50 +412,114 @@ def unwrap_rotvecs(r: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------------
+TOL = 1e-3  # optimiser tolerance on every (scaled) constraint
+
+
+class _Stopped(Exception):
+    """Raised from the optimiser's callback to end a stage early (another start is feasible)."""
+
+
+class StageResult(NamedTuple):
+    """Per start (*batch,): converged, cost, violation; the stage's outer iterations and evaluations."""
+    converged: torch.Tensor
+    cost: torch.Tensor
+    violation: torch.Tensor
+    n_outer: int
+    n_evals: int
+
+
 def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters: int, verbose=True,
-                inner: str = "batched_lbfgs", label: str = ""):
+                inner: str = "batched_lbfgs", label: str = "", stop=None):
     """One stage: penalty method or augmented Lagrangian (L-BFGS inner solves) over every start as one
-    batch; returns the result and the best start (feasible with least cost, else least violation)."""
+    batch; returns a :class:`StageResult` and the best start (feasible with least cost, else least
+    violation). ``stop`` (an ``Event``, shared with other processes solving other starts): set when a
+    start here is feasible; the stage ends after the outer iteration in which it is found set (the first
+    feasible start wins the race)."""
+    calls, last = [0], {}
+
+    def fun():
+        calls[0] += 1
+        return prob.fun()
+
     def show(it, rec):
+        last.update(it=it, rec=rec)
         if verbose:
             print(f"  {label}outer {it}: t {rec['time']:.0f} s, worst " + ", ".join(
                 f"{k} {np.round(v.numpy(), 3).tolist()}" for k, v in rec["violations"].items()), flush=True)
+        if stop is not None:
+            if bool((rec["violation"] <= TOL).any()):
+                stop.set()
+            if stop.is_set():
+                raise _Stopped
+
     B = prob.spline.free.shape[0]
     solver = penalty_method if method == "penalty" else augmented_lagrangian
     kw = dict(weight0=weights) if method == "penalty" else dict(rho0=weights)
-    res = solver(prob.fun, prob.params(), batch_shape=(B,), tol=1e-3, max_outer=outer, inner_iters=iters,
-                 progress=False, callback=show, growth=10.0, inner=inner, **kw)
-    best = int(torch.argmin(torch.where(res.converged, res.cost, 1e6 + res.violation)))
-    return res, best
+    try:
+        res = solver(fun, prob.params(), batch_shape=(B,), tol=TOL, max_outer=outer, inner_iters=iters,
+                     progress=False, callback=show, growth=10.0, inner=inner, **kw)
+        out = StageResult(res.converged, res.cost, res.violation, res.n_outer, calls[0])
+    except _Stopped:
+        rec = last["rec"]
+        out = StageResult(rec["violation"] <= TOL, rec["cost"], rec["violation"], last["it"] + 1, calls[0])
+    best = int(torch.argmin(torch.where(out.converged, out.cost, 1e6 + out.violation)))
+    return out, best
 
 
-def stage1_starts(job):
+def stage1_starts(job, stop=None, results=None):
     """Stage 1 (penalty method, 201 samples by default) for some of the random starts, as one batch; also
     the body of a worker process. ``job``: dict of start indices, their initial shapes (k, 801, 12) on
     ``linspace(0, 2, 801)``, N, outer and inner iterations, inner solver, threads, verbose. Returns one
-    dict per start (state, converged, cost, violation) and the stage's counters."""
+    dict per start (state, converged, cost, violation) and the stage's counters (put on the queue
+    ``results`` instead when given)."""
     torch.set_num_threads(job["threads"])
     t0, c0 = time.perf_counter(), time.process_time()
     prob = ArmProblem(build_model(), N=job["N"], batch=len(job["starts"]))
     prob.set_shape(np.linspace(0.0, T_END, 801), job["shapes"])
     label = f"starts {job['starts']}: " if job.get("label") else ""
     res, _ = solve_stage(prob, "penalty", W_STAGE1, job["outer"], job["iters"], job["verbose"], job["inner"],
-                         label)
+                         label, stop)
     out = [dict(start=s, state=prob.state(b), converged=bool(res.converged[b]), cost=float(res.cost[b]),
                 violation=float(res.violation[b])) for b, s in enumerate(job["starts"])]
-    return out, dict(outer=res.n_outer, evals=res.n_evals, wall=time.perf_counter() - t0,
-                     cpu=time.process_time() - c0)
+    out = out, dict(outer=res.n_outer, evals=res.n_evals, wall=time.perf_counter() - t0,
+                    cpu=time.process_time() - c0)
+    if results is None:
+        return out
+    # numpy across processes (torch's shared-memory tensor pickling needs the sender alive)
+    for r in out[0]:
+        r["state"] = {k: (v.numpy() if isinstance(v, torch.Tensor) else v) for k, v in r["state"].items()}
+    results.put(out)
 
 
 def run_stage1(jobs):
-    """``stage1_starts`` for every job: in this process for one job, else one spawned process per job
-    (the starts are independent problems: splitting them changes nothing but the wall time)."""
-    if len(jobs) == 1:
-        return [stage1_starts(jobs[0])]
+    """``stage1_starts`` for every job, sharing a stop event (the first feasible start ends the stage
+    everywhere): in this process for one job, else one spawned process per job (the starts are
+    independent problems: splitting them changes nothing but the wall time)."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-    with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context("spawn")) as ex:
-        return list(ex.map(stage1_starts, jobs))
+    ctx = multiprocessing.get_context("spawn")
+    if len(jobs) == 1:
+        import threading
+        return [stage1_starts(jobs[0], threading.Event())]
+    stop, results = ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=stage1_starts, args=(job, stop, results)) for job in jobs]
+    for p in procs:
+        p.start()
+    import queue
+    out = []
+    try:
+        while len(out) < len(procs):
+            try:
+                out.append(results.get(timeout=0.5))
+            except queue.Empty:
+                bad = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+                if bad:
+                    raise RuntimeError(f"a stage-1 worker process failed (exit code {bad[0]})") from None
+    finally:
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+    return out
 
 
 W_STAGE1 = dict(via=1.0, end=1.0, tau_base=1.0, tau_joints=10.0, obstacle=1e3, self=1e3)
@@ -611,7 +683,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="save t, q, qd, qdd, tau (401 samples) to this .npz")
     ap.add_argument("--fig-dir", default=None, help="save figures here")
-    ap.add_argument("--starts", type=int, default=4, help="random shape loops solved as one batch in stage 1")
+    ap.add_argument("--starts", type=int, default=2,
+                    help="random shape loops solved in stage 1 (split over --workers)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stage1-outer", type=int, default=12, help="penalty updates in stage 1")
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per outer iteration")
@@ -673,7 +746,7 @@ def main(argv=None):
         results = run_stage1(jobs)
         starts = sorted((r for rs, _ in results for r in rs), key=lambda r: r["start"])
         best = min(starts, key=lambda r: (not r["converged"], r["cost"] if r["converged"] else r["violation"]))
-        st = best["state"]
+        st = {k: (torch.as_tensor(v) if isinstance(v, np.ndarray) else v) for k, v in best["state"].items()}
         counters = [c for _, c in results]
         stage1_parent_cpu = time.process_time() - c0  # the workers' CPU time is added to it below
         timings["stage 1"] = (time.perf_counter() - t0,
