@@ -432,9 +432,9 @@ def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters:
                 inner: str = "batched_lbfgs", label: str = "", stop=None):
     """One stage: penalty method or augmented Lagrangian (L-BFGS inner solves) over every start as one
     batch; returns a :class:`StageResult` and the best start (feasible with least cost, else least
-    violation). ``stop`` (an ``Event``, shared with other processes solving other starts): set when a
-    start here is feasible; the stage ends after the outer iteration in which it is found set (the first
-    feasible start wins the race)."""
+    violation). ``stop(it, feasible) -> bool`` (shared with the processes solving the other starts, see
+    :class:`Rendezvous`): called after every outer iteration with whether a start here is feasible; the
+    stage ends when it returns True (the first outer iteration at which any start anywhere is feasible)."""
     calls, last = [0], {}
 
     def fun():
@@ -446,11 +446,8 @@ def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters:
         if verbose:
             print(f"  {label}outer {it}: t {rec['time']:.0f} s, worst " + ", ".join(
                 f"{k} {np.round(v.numpy(), 3).tolist()}" for k, v in rec["violations"].items()), flush=True)
-        if stop is not None:
-            if bool((rec["violation"] <= TOL).any()):
-                stop.set()
-            if stop.is_set():
-                raise _Stopped
+        if stop is not None and stop(it, bool((rec["violation"] <= TOL).any())):
+            raise _Stopped
 
     B = prob.spline.free.shape[0]
     solver = penalty_method if method == "penalty" else augmented_lagrangian
@@ -466,12 +463,12 @@ def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters:
     return out, best
 
 
-def stage1_starts(job, stop=None, results=None):
+def stage1_starts(job, stop=None):
     """Stage 1 (penalty method, 201 samples by default) for some of the random starts, as one batch; also
     the body of a worker process. ``job``: dict of start indices, their initial shapes (k, 801, 12) on
     ``linspace(0, 2, 801)``, N, outer and inner iterations, inner solver, threads, verbose. Returns one
-    dict per start (state, converged, cost, violation) and the stage's counters (put on the queue
-    ``results`` instead when given)."""
+    dict per start (state, converged, cost, violation) and the stage's counters; ``stop`` as for
+    :func:`solve_stage`."""
     torch.set_num_threads(job["threads"])
     t0, c0 = time.perf_counter(), time.process_time()
     prob = ArmProblem(build_model(), N=job["N"], batch=len(job["starts"]))
@@ -481,35 +478,57 @@ def stage1_starts(job, stop=None, results=None):
                          label, stop)
     out = [dict(start=s, state=prob.state(b), converged=bool(res.converged[b]), cost=float(res.cost[b]),
                 violation=float(res.violation[b])) for b, s in enumerate(job["starts"])]
-    out = out, dict(outer=res.n_outer, evals=res.n_evals, wall=time.perf_counter() - t0,
-                    cpu=time.process_time() - c0)
-    if results is None:
-        return out
+    return out, dict(outer=res.n_outer, evals=res.n_evals, wall=time.perf_counter() - t0,
+                     cpu=time.process_time() - c0)
+
+
+class Rendezvous:
+    """The stop rule of stage 1 across worker processes, deterministic: after outer iteration ``it`` each
+    worker posts whether one of its starts is feasible, waits until every worker has posted for ``it``,
+    and all stop if any start is feasible (the same iteration everywhere, whatever the timing)."""
+
+    def __init__(self, ctx, n_workers: int, max_outer: int):
+        self.n, self.m = n_workers, max_outer
+        self.flags = ctx.Array("b", n_workers * max_outer, lock=False)  # 0 pending, 1 infeasible, 2 feasible
+        self.worker = 0
+
+    def __call__(self, it: int, feasible: bool) -> bool:
+        self.flags[self.worker * self.m + it] = 2 if feasible else 1
+        while True:
+            got = [self.flags[w * self.m + it] for w in range(self.n)]
+            if all(got):
+                return 2 in got
+            time.sleep(0.002)
+
+
+def _stage1_worker(job, rendezvous, worker, results):
+    rendezvous.worker = worker
+    out = stage1_starts(job, rendezvous)
     # numpy across processes (torch's shared-memory tensor pickling needs the sender alive)
     for r in out[0]:
         r["state"] = {k: (v.numpy() if isinstance(v, torch.Tensor) else v) for k, v in r["state"].items()}
-    results.put(out)
+    results.put((worker, out))
 
 
 def run_stage1(jobs):
-    """``stage1_starts`` for every job, sharing a stop event (the first feasible start ends the stage
-    everywhere): in this process for one job, else one spawned process per job (the starts are
-    independent problems: splitting them changes nothing but the wall time)."""
-    import multiprocessing
-    ctx = multiprocessing.get_context("spawn")
+    """``stage1_starts`` for every job: in this process for one job, else one spawned process per job
+    (the starts are independent problems: splitting them changes nothing but the wall time). Either
+    way the stage ends at the first outer iteration at which some start is feasible."""
     if len(jobs) == 1:
-        import threading
-        return [stage1_starts(jobs[0], threading.Event())]
-    stop, results = ctx.Event(), ctx.Queue()
-    procs = [ctx.Process(target=stage1_starts, args=(job, stop, results)) for job in jobs]
+        return [stage1_starts(jobs[0], lambda it, feasible: feasible)]
+    import multiprocessing
+    import queue
+    ctx = multiprocessing.get_context("spawn")
+    rv, results = Rendezvous(ctx, len(jobs), max(j["outer"] for j in jobs)), ctx.Queue()
+    procs = [ctx.Process(target=_stage1_worker, args=(job, rv, w, results)) for w, job in enumerate(jobs)]
     for p in procs:
         p.start()
-    import queue
-    out = []
+    out = {}
     try:
         while len(out) < len(procs):
             try:
-                out.append(results.get(timeout=0.5))
+                w, r = results.get(timeout=0.5)
+                out[w] = r
             except queue.Empty:
                 bad = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
                 if bad:
@@ -519,7 +538,7 @@ def run_stage1(jobs):
             p.join(timeout=10)
             if p.is_alive():
                 p.terminate()
-    return out
+    return [out[w] for w in range(len(jobs))]
 
 
 W_STAGE1 = dict(via=1.0, end=1.0, tau_base=1.0, tau_joints=10.0, obstacle=1e3, self=1e3)
