@@ -328,8 +328,11 @@ class ArmProblem:
         Bm = sp.basis(torch.as_tensor(t, dtype=self.dtype), 0)[0]
         y = torch.as_tensor(shape, dtype=self.dtype)
         ns, ne = sp.n_start, sp.n_ctrl - sp.n_end
-        A = torch.cat((Bm[:, ns:ne], Bm[:, ne:].sum(-1, keepdim=True)), -1)
-        sol = torch.linalg.lstsq(A.expand(y.shape[0], *A.shape), y).solution
+        A = torch.cat((Bm[:, ns:ne], Bm[:, ne:].sum(-1, keepdim=True)), -1).double().numpy()
+        # numpy's least squares: torch's (MKL) gives run-to-run different last bits here, and the
+        # optimisation amplifies them; this keeps a seed's run reproducible
+        sol = torch.as_tensor(np.stack([np.linalg.lstsq(A, yb, rcond=None)[0] for yb in y.double().numpy()]),
+                              dtype=self.dtype)
         sp.free.copy_(sol[:, :-1])
         sp.end_free.copy_(sol[:, -1:])
 

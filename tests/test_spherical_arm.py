@@ -3,8 +3,8 @@ momentum identity the construction relies on, the zero-momentum connection (angu
 torque ~0 by torch_cmtm and by MuJoCo), the Magnus integration of the base against a fine reference,
 and a shortened end-to-end run.
 
-The full solve from random starts is the README command (``python examples/spherical_arm.py``, about
-9 minutes on one core); the end-to-end test here polishes its stored result
+The full solve from random starts is the README command (``python examples/spherical_arm.py``, well
+under 90 s on this 2-core machine); the end-to-end test here polishes its stored result
 (``examples/data/spherical_arm_shape.pt``, written by that command's ``--save-shape``) through the
 example's own final stage (``--quick``) and asserts every constraint on the saved output, recomputed
 independently (torch_cmtm and MuJoCo inverse dynamics, MuJoCo kinematics, distances from scratch)."""
