@@ -136,12 +136,13 @@ def batched_lbfgs(merit_fn: Callable[[], torch.Tensor], params, batch_shape: Seq
     ``merit_fn()`` returns the per-problem objective ``(*batch,)`` of the current ``params`` (leaf tensors
     whose leading dims are ``batch_shape``; problem b's value must depend on problem b's slice only).
     Unlike ``torch.optim.LBFGS`` on the sum, every problem keeps its own curvature pairs, search direction
-    and step length (a weak-Wolfe bracketing line search: Armijo ``f <= f0 + c1 t g.d``, curvature
-    ``g_t.d >= c2 g.d``, bisection once bracketed), so problems of very different scales (e.g. penalty
-    weights grown differently) do not hold each other back; each call of ``merit_fn`` evaluates every
-    problem at its own trial point. A problem stops after ``max_iter`` accepted steps, when
-    ``max |g| <= tolerance_grad``, when a step changes ``x`` by less than ``tolerance_change`` (max norm), or
-    when its line search fails ``max_ls`` times; ``done`` (*batch,) marks problems not to move.
+    and step length (a weak-Wolfe line search: Armijo ``f <= f0 + c1 t g.d`` and curvature
+    ``g_t.d >= c2 g.d``, trial steps by safeguarded quadratic / secant interpolation), so problems of
+    very different scales (e.g. penalty weights grown differently) do not hold each other back; each
+    call of ``merit_fn`` evaluates every problem at its own trial point. A problem stops after ``max_iter`` accepted steps, when ``max |g| <= tolerance_grad``, when a
+    step changes ``x`` by less than ``tolerance_change`` (max norm), or after ``max_ls`` rejected trials
+    in one line search (keeping the last trial if it satisfies Armijo); ``done`` (*batch,) marks
+    problems not to move.
     Returns the per-problem final objective (detached) and the number of ``merit_fn`` evaluations.
     """
     params = _params_list(params)
@@ -234,7 +235,7 @@ def batched_lbfgs(merit_fn: Callable[[], torch.Tensor], params, batch_shape: Seq
         f = torch.where(acc, ft, f)
         g = torch.where(acc[:, None], gt, g)
         n_iter = n_iter + acc
-        # failed line searches stop at the best Armijo point found (or where they are)
+        # failed line searches stop at the last trial if it satisfies Armijo, else where they are
         fail = ~stop & ~acc & (n_ls >= max_ls)
         take = fail & armijo
         x = torch.where(take[:, None], xt, x)
