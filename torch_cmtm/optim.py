@@ -139,10 +139,11 @@ def batched_lbfgs(merit_fn: Callable[[], torch.Tensor], params, batch_shape: Seq
     and step length (a weak-Wolfe line search: Armijo ``f <= f0 + c1 t g.d`` and curvature
     ``g_t.d >= c2 g.d``, trial steps by safeguarded quadratic / secant interpolation), so problems of
     very different scales (e.g. penalty weights grown differently) do not hold each other back; each
-    call of ``merit_fn`` evaluates every problem at its own trial point. A problem stops after ``max_iter`` accepted steps, when ``max |g| <= tolerance_grad``, when a
-    step changes ``x`` by less than ``tolerance_change`` (max norm), or after ``max_ls`` rejected trials
-    in one line search (keeping the last trial if it satisfies Armijo); ``done`` (*batch,) marks
-    problems not to move.
+    call of ``merit_fn`` evaluates every problem at its own trial point. A problem stops after
+    ``max_iter`` accepted steps, when ``max |g| <= tolerance_grad``, when a step changes ``x`` by less
+    than ``tolerance_change`` (max norm), or after ``max_ls`` rejected trials in one line search (keeping
+    the last trial if it satisfies Armijo); ``done`` (*batch,) marks problems not to move.
+
     Returns the per-problem final objective (detached) and the number of ``merit_fn`` evaluations.
     """
     params = _params_list(params)

@@ -19,8 +19,9 @@ from ..model import Model
 from ..spatial import cross_force_dual, inv_transform_force, transform_force
 from .kinematics import BodyStates
 
-__all__ = ["Forces", "body_forces", "inertial_forces", "subtree_mask", "joint_forces_from_world", "external_wrench_from", "zmp_from_wrench", "com_from_states",
-           "composite_inertias", "mass_matrix_from", "torques_from"]
+__all__ = ["Forces", "body_forces", "inertial_forces", "subtree_mask", "joint_forces_from_world",
+           "external_wrench_from", "zmp_from_wrench", "com_from_states", "composite_inertias", "mass_matrix_from",
+           "torques_from"]
 
 
 class Forces(NamedTuple):
