@@ -712,9 +712,8 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per outer iteration")
     ap.add_argument("--stage1-N", type=int, default=200, help="time steps in stage 1 (samples: N + 1)")
     ap.add_argument("--stage2-outer", type=int, default=0, help="augmented-Lagrangian updates in stage 2 (0: skip)")
-    ap.add_argument("--final-outer", type=int, default=10, help="augmented-Lagrangian updates in stage 3")
-    ap.add_argument("--final-iters", type=int, default=None, help="L-BFGS iterations per update in stage 3 "
-                    "(default: --iters)")
+    ap.add_argument("--final-outer", type=int, default=12, help="augmented-Lagrangian updates in stage 3")
+    ap.add_argument("--final-iters", type=int, default=60, help="L-BFGS iterations per update in stage 3")
     ap.add_argument("--init-shape", default=None,
                     help="start from saved shape control points (.pt) and run only the final stage")
     ap.add_argument("--save-shape", default=None, help="save the solved shape control points (.pt)")
@@ -737,8 +736,7 @@ def main(argv=None):
     verbose = not args.no_progress
     if args.quick and args.init_shape is None:
         args.init_shape = SHAPE_PATH
-    final_outer, final_iters = (2, 40) if args.quick else (
-        args.final_outer, args.iters if args.final_iters is None else args.final_iters)
+    final_outer, final_iters = (2, 40) if args.quick else (args.final_outer, args.final_iters)
 
     model = build_model()
     timings, iters = {}, {}
