@@ -416,6 +416,7 @@ def unwrap_rotvecs(r: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------------------
 TOL = 1e-3  # optimiser tolerance on every (scaled) constraint
+STAGE1_TOL = 1e-2  # stage 1 ends when a start is this close (1 % of the tightened limits): stage 3 polishes
 
 
 class _Stopped(Exception):
@@ -432,12 +433,13 @@ class StageResult(NamedTuple):
 
 
 def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters: int, verbose=True,
-                inner: str = "batched_lbfgs", label: str = "", stop=None):
+                inner: str = "batched_lbfgs", label: str = "", stop=None, stop_tol: float = TOL):
     """One stage: penalty method or augmented Lagrangian (L-BFGS inner solves) over every start as one
     batch; returns a :class:`StageResult` and the best start (feasible with least cost, else least
     violation). ``stop(it, feasible) -> bool`` (shared with the processes solving the other starts, see
-    :class:`Rendezvous`): called after every outer iteration with whether a start here is feasible; the
-    stage ends when it returns True (the first outer iteration at which any start anywhere is feasible)."""
+    :class:`Rendezvous`): called after every outer iteration with whether a start here is feasible to
+    ``stop_tol``; the stage ends when it returns True (the first outer iteration at which any start
+    anywhere is)."""
     calls, last = [0], {}
 
     def fun():
@@ -449,7 +451,7 @@ def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters:
         if verbose:
             print(f"  {label}outer {it}: t {rec['time']:.0f} s, worst " + ", ".join(
                 f"{k} {np.round(v.numpy(), 3).tolist()}" for k, v in rec["violations"].items()), flush=True)
-        if stop is not None and stop(it, bool((rec["violation"] <= TOL).any())):
+        if stop is not None and stop(it, bool((rec["violation"] <= stop_tol).any())):
             raise _Stopped
 
     B = prob.spline.free.shape[0]
@@ -461,7 +463,7 @@ def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters:
         out = StageResult(res.converged, res.cost, res.violation, res.n_outer, calls[0])
     except _Stopped:
         rec = last["rec"]
-        out = StageResult(rec["violation"] <= TOL, rec["cost"], rec["violation"], last["it"] + 1, calls[0])
+        out = StageResult(rec["violation"] <= stop_tol, rec["cost"], rec["violation"], last["it"] + 1, calls[0])
     best = int(torch.argmin(torch.where(out.converged, out.cost, 1e6 + out.violation)))
     return out, best
 
@@ -478,7 +480,7 @@ def stage1_starts(job, stop=None):
     prob.set_shape(np.linspace(0.0, T_END, 801), job["shapes"])
     label = f"starts {job['starts']}: " if job.get("label") else ""
     res, _ = solve_stage(prob, "penalty", W_STAGE1, job["outer"], job["iters"], job["verbose"], job["inner"],
-                         label, stop)
+                         label, stop, STAGE1_TOL)
     out = [dict(start=s, state=prob.state(b), converged=bool(res.converged[b]), cost=float(res.cost[b]),
                 violation=float(res.violation[b])) for b, s in enumerate(job["starts"])]
     return out, dict(outer=res.n_outer, evals=res.n_evals, wall=time.perf_counter() - t0,
@@ -765,7 +767,7 @@ def main(argv=None):
         t0, c0 = time.perf_counter(), time.process_time()
         results = run_stage1(jobs)
         starts = sorted((r for rs, _ in results for r in rs), key=lambda r: r["start"])
-        best = min(starts, key=lambda r: (not r["converged"], r["cost"] if r["converged"] else r["violation"]))
+        best = min(starts, key=lambda r: (r["violation"], r["cost"]))  # the nearest to feasible
         st = {k: (torch.as_tensor(v) if isinstance(v, np.ndarray) else v) for k, v in best["state"].items()}
         counters = [c for _, c in results]
         stage1_parent_cpu = time.process_time() - c0  # the workers' CPU time is added to it below
