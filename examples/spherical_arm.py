@@ -25,15 +25,22 @@ i.e. choosing shape loops whose zero-momentum holonomy turns the arm z -> y -> x
 (the arm cannot simply swing - its angular momentum must stay ~0 - and no 0.2 m link can
 cross a hoop's centre line, so the joints slide out through the holes, fold, and the folded arm
 reorients by shape changes). The full-coordinate formulation with a penalised base torque stalled at
-0.46 Nm here. The base orientation R_1 is integrated from psi_1 by the 4th-order (two-point Gauss)
-Magnus scheme, its rate psi_1_dot by central differences of the connection; joint torques by
-torch_cmtm's inverse dynamics (Eqs. 18, 31, 36), link positions by its CMTM forward kinematics
-(Eq. 10), gradients by its analytic backward.
+0.46 Nm here.
 
-Three stages (torch_cmtm.optim): (1) penalty method with L-BFGS, several random shape loops as one
-batch, 201 samples; (2) augmented Lagrangian from the best start; (3) augmented Lagrangian on 401
-samples. Inside the optimiser the limits are tightened by small margins so the true ones hold on
-every sample and between samples (a 4001-sample check is printed).
+Evaluation (every term on torch_cmtm's C++ kernels and analytic backward, nothing but the samples):
+G and L_s in closed form from one ``forward_kinematics`` of the shape (Eq. 10); the base rate exactly,
+``psi_1_dot = -G^-1 b_1`` with ``b_1`` the base torque of ``inverse_dynamics`` at zero base
+acceleration (Eqs. 18, 31, 36: the base torque is affine in the base acceleration, and zero along the
+connection), so the residual base torque is round-off; the base orientation R_1 by a 4th-order Magnus
+scheme on the samples' ``(psi_1, psi_1_dot)``; joint torques by ``inverse_dynamics``; distances to the
+cylinder centre lines by inner products with the segments (:class:`SegmentDistances`).
+
+Stages (torch_cmtm.optim, ``inner="batched_lbfgs"``: one L-BFGS per start, so starts of different
+penalty scales do not slow each other down): (1) penalty method from random shape loops, 201 samples,
+the starts split over two worker processes (both cores); (2, off by default) augmented Lagrangian on
+201 samples; (3) augmented Lagrangian from the best start on 401 samples. Inside the optimiser the
+limits are tightened by small margins so the true ones hold on every sample and between samples (a
+4001-sample check is printed).
 
     python examples/spherical_arm.py --out traj.npz --fig-dir figs
 """
@@ -44,9 +51,14 @@ import math
 import os
 import sys
 import time
+from typing import NamedTuple
 
-import numpy as np
-import torch
+# torch's OpenMP threads sleep instead of spinning while they wait: with two threads on a loaded 2-core
+# machine, spinning made a run ~10x slower here (set before torch is imported; an explicit value wins)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 import torch_cmtm as tc
 from torch_cmtm import so3
@@ -63,8 +75,8 @@ TAU_BASE, TAU_OTHER = 0.1, 20.0
 CLEARANCE, SELF_DIST = 0.15, 0.1
 VIA_TOL = 1e-3  # m: the via and end points are met to 1 mm
 # optimiser margins: torques 3 % below the limit, clearance 0.5 % and self distance 1 % above it; the
-# via point to 0.5 mm and the end point to 0.05 mm
-MARGINS = dict(tau=0.03, clear=0.005, self=0.01, via=0.5e-3, end=0.5e-4)
+# via and end points to 0.5 mm (the 400-step base orientation is within ~1e-5 of the 4000-step one)
+MARGINS = dict(tau=0.03, clear=0.005, self=0.01, via=0.5e-3, end=0.5e-3)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -99,6 +111,26 @@ def segment_distance(P: torch.Tensor, A: torch.Tensor, B: torch.Tensor) -> torch
     return (rel - s[..., None] * d).norm(dim=-1)
 
 
+class SegmentDistances:
+    """:func:`segment_distance` for fixed segments [A, B] (S, 3), vectorised for the optimiser: with
+    ``d = B - A`` and ``s = clamp((P.d - A.d) / |d|^2, 0, 1)``, ``|P - A - s d|^2 = |P|^2 - 2 P.A + |A|^2
+    - s (2 (P.d - A.d) - s |d|^2)``, i.e. two (3, S) matrix products and no (..., K, S, 3) intermediates.
+    The expansion costs a few digits where |P|, |A| >> the distance (here both <= ~1 m against 0.15 m:
+    ~1e-15 m)."""
+
+    def __init__(self, A: torch.Tensor, B: torch.Tensor):
+        self.A, self.d = A, B - A
+        self.dd = (self.d * self.d).sum(-1)
+        self.Ad = (A * self.d).sum(-1)
+        self.AA = (A * A).sum(-1)
+
+    def __call__(self, P: torch.Tensor) -> torch.Tensor:
+        Pd = P @ self.d.T - self.Ad
+        s = (Pd / self.dd).clamp(0.0, 1.0)
+        sq = (P * P).sum(-1, keepdim=True) - 2 * (P @ self.A.T) + self.AA - s * (2 * Pd - s * self.dd)
+        return sq.clamp(min=1e-30).sqrt()
+
+
 def pair_distances(P: torch.Tensor) -> torch.Tensor:
     """Pairwise distances of the 5 joint centres, i < j: (..., 10)."""
     i, j = torch.triu_indices(5, 5, 1)
@@ -118,9 +150,23 @@ def arm_points(model: tc.Model, q: torch.Tensor):
 # zero-momentum connection and Magnus integration
 def rot_rates(r, rd, rdd):
     """Local angular velocity and acceleration of rotation vectors r(t): ``psi = Jr(r) r_dot``,
-    ``psi_dot = Jr r_ddot + Jr_dot r_dot`` (section 2.1's rotation-vector parameterisation)."""
-    J, Jd = so3.right_jacobian(r), so3.right_jacobian_dot(r, rd)
-    return (J @ rd[..., None])[..., 0], (J @ rdd[..., None] + Jd @ rd[..., None])[..., 0]
+    ``psi_dot = Jr r_ddot + Jr_dot r_dot`` (section 2.1's rotation-vector parameterisation), with
+    ``Jr = E - b [r x] + c [r x]^2`` applied by cross products (no 3x3 matrices): r, rd, rdd (..., 3)."""
+    t2, t, small = so3._angle_coeffs(r)
+    _, b, c = so3._sinc_terms(r)
+    tt = t * t  # the safe angle squared (1 on the small branch)
+    s, co = torch.sin(t), torch.cos(t)
+    # d b / d(t^2), d c / d(t^2), with Taylor branches near zero (as so3.right_jacobian_dot)
+    db = torch.where(small, -1.0 / 24 + t2 / 360, (t * s - 2 * (1 - co)) / (2 * tt * tt))
+    dc = torch.where(small, -1.0 / 120 + t2 / 2520, (3 * s - t * co - 2 * t) / (2 * tt * tt * t))
+    du = 2 * (r * rd).sum(-1, keepdim=True)  # d(t^2)/dt
+    b, c, db, dc = b[..., None], c[..., None], db[..., None] * du, dc[..., None] * du
+    cross = torch.linalg.cross
+    r_rd, r_rdd = cross(r, rd), cross(r, rdd)
+    r_r_rd = cross(r, r_rd)
+    w = rd - b * r_rd + c * r_r_rd
+    dw = rdd - b * r_rdd + c * cross(r, r_rdd) - db * r_rd + dc * r_r_rd + c * cross(rd, r_rd)
+    return w, dw
 
 
 def angular_momentum(M, R, p, v, w):
@@ -137,15 +183,25 @@ class Connection:
     """The zero-angular-momentum connection of the arm: for shapes r (..., 12) (rotation vectors of
     joints 2..5) and their first two derivatives, ``psi_1 = -G^-1 L_s`` in link 1's frame, where
     ``L_s`` is the angular momentum of the shape motion with the base at rest and identity orientation
-    and ``G`` (..., 3, 3) the locked inertia (momentum of a unit rigid rotation of the whole arm about
-    each world axis). Returns the base-frame link positions and end effector, the shape's local
-    rates ``w, dw`` (..., 12) and ``psi_1`` (..., 3)."""
+    and ``G`` (..., 3, 3) the locked inertia of the whole arm about the origin (the base block of the
+    mass matrix). Both come in closed form from one ``tc.forward_kinematics`` of ``q = (0, r)``,
+    ``qd = (0, w)`` (C++ forward, analytic backward):
+
+        L_s = sum_b R_b n_b + p_b x R_b f_b,   [f_b; n_b] = M_b [v_b; w_b]
+        G = sum_b R_b Ibar_b R_b^T + m_b (|p_b|^2 E - p_b p_b^T) + 2 (u_b . p_b) E - p_b u_b^T - u_b p_b^T
+
+    with ``Ibar_b`` the rotational inertia about the body origin and ``u_b = R_b m_b c_b`` (the lower
+    right block of ``A_b^-T M_b A_b^-1``). Returns ``q``, the shape's local rates ``w, dw`` (..., 12),
+    ``psi1`` (..., 3), ``G``, the base-frame joint centres ``P`` (..., 5, 3) and end effector ``ee``."""
 
     def __init__(self, model: tc.Model):
         self.model = model
         self.links = [model.link(f"link{k}") for k in range(1, 6)]
         self.ee = model.link("ee")
         self.M = model.M[[model.link_body[i] for i in self.links]]
+        self.mass = self.M[:, 0, 0]
+        self.mc = torch.stack((-self.M[:, 4, 2], self.M[:, 3, 2], -self.M[:, 3, 1]), -1)  # m c from [m c x]
+        self.Ibar = self.M[:, 3:, 3:]
 
     def __call__(self, r, rd, rdd):
         sh = r.shape[:-1]
@@ -156,17 +212,19 @@ class Connection:
         fk = tc.forward_kinematics(self.model, q, torch.cat((z, w), -1))
         L = self.links
         R, p = fk.R[..., L, :, :], fk.p[..., L, :]
-        Ls = angular_momentum(self.M, R, p, fk.v[..., L, :], fk.w[..., L, :])
-        # a rigid rotation with world angular velocity e_i: body twist (R^T (e_i x p), R^T e_i)
-        E = torch.eye(3, dtype=r.dtype, device=r.device)
-        Rt = R.transpose(-1, -2)[..., None, :, :, :]                       # (..., 1, 5, 3, 3)
-        Eb = E[:, None, :].expand(*sh, 3, 5, 3)
-        pb = p[..., None, :, :].expand(*sh, 3, 5, 3)
-        wu = (Rt @ Eb[..., None])[..., 0]
-        vu = (Rt @ torch.linalg.cross(Eb, pb, dim=-1)[..., None])[..., 0]
-        G = angular_momentum(self.M, R[..., None, :, :, :], pb, vu, wu).transpose(-1, -2)
+        # products with the constant per-body inertias and sums over bodies as einsums (batched matmuls)
+        h = torch.einsum("kij,...kj->...ki", self.M, fk.twist[..., L, :])  # body momenta [f; n]
+        f = torch.einsum("...kij,...kj->...ki", R, h[..., :3])
+        n = torch.einsum("...kij,...kj->...ki", R, h[..., 3:])
+        Ls = (n + torch.linalg.cross(p, f, dim=-1)).sum(-2)
+        u = torch.einsum("...kij,kj->...ki", R, self.mc)
+        RIR = torch.einsum("...kil,...kml->...im", torch.einsum("...kij,kjl->...kil", R, self.Ibar), R)
+        A = self.mass[:, None] * p + u
+        S = torch.einsum("...ki,...kj->...ij", A, p) + torch.einsum("...ki,...kj->...ij", p, u)
+        trace = ((A + u) * p).sum((-1, -2))
+        G = RIR - S + trace[..., None, None] * torch.eye(3, dtype=r.dtype, device=r.device)
         psi1 = -torch.linalg.solve(G, Ls[..., None])[..., 0]
-        return dict(q=q, w=w, dw=dw, psi1=psi1, P=p, ee=fk.p[..., self.ee, :])
+        return dict(q=q, w=w, dw=dw, psi1=psi1, G=G, P=p, ee=fk.p[..., self.ee, :])
 
 
 def prefix_products(E: torch.Tensor) -> torch.Tensor:
@@ -179,10 +237,13 @@ def prefix_products(E: torch.Tensor) -> torch.Tensor:
     return E
 
 
-def magnus4(w1: torch.Tensor, w2: torch.Tensor, dt: float) -> torch.Tensor:
-    """4th-order Magnus step of ``R_dot = R [psi x]`` from the angular velocities at the two Gauss
-    points of the step: ``Omega = dt/2 (w1 + w2) + sqrt(3)/12 dt^2 (w1 x w2)``, ``R+ = R exp(Omega)``."""
-    om = 0.5 * dt * (w1 + w2) + (math.sqrt(3.0) / 12.0) * dt * dt * torch.linalg.cross(w1, w2, dim=-1)
+def magnus4(w0: torch.Tensor, w1: torch.Tensor, d0: torch.Tensor, d1: torch.Tensor, dt: float) -> torch.Tensor:
+    """4th-order Magnus step of ``R_dot = R [psi x]`` from the angular velocities ``w0, w1`` and their
+    rates ``d0, d1`` at the two ends of the step (Hermite data: no samples inside the step):
+    ``Omega = dt/2 (w0 + w1) + dt^2/12 (d0 - d1) + dt^2/12 (w0 x w1)``, ``R+ = R exp(Omega)``. The first two
+    terms are the Hermite (corrected trapezoid) quadrature of ``int psi`` and the last the commutator term
+    ``dt^3/12 a0 x a1`` of ``psi = a0 + a1 (t - t_mid)``, both with O(dt^5) local error."""
+    om = 0.5 * dt * (w0 + w1) + (dt * dt / 12.0) * (d0 - d1 + torch.linalg.cross(w0, w1, dim=-1))
     return so3.exp(om)
 
 
@@ -229,13 +290,15 @@ def initial_shape(t, rng, amp=0.3, harmonics=2):
 class ArmProblem:
     """Shape B-spline (batch, n_ctrl, 12) on [0, 2]; base by the connection and Magnus integration.
 
-    ``set_grid(N)``: N steps (N + 1 samples, N even so t = 1 s is a sample). Each evaluation samples
-    the spline at the grid, at the two Gauss points of every step (Magnus) and at t +- h_fd of the
-    interior samples (psi_1_dot by central differences; psi_1_dot = 0 at the ends, where the shape
-    is at rest with zero acceleration). The difference's O(h_fd^2) truncation error is the whole
-    residual base torque (3.7e-4 Nm at h_fd = 1e-5, 3.7e-6 Nm at 1e-6; roundoff takes over near 1e-7)."""
+    ``set_grid(N)``: N steps, N + 1 samples (N even so that t = 1 s is a sample); every quantity is
+    evaluated at the samples only. The base rate ``psi_1_dot`` is exact: the base torque is affine in the
+    base acceleration, ``tau_1(x) = G x + b_1`` (G the locked inertia, ``b_1`` = inverse dynamics with
+    ``x = 0``), and the true ``psi_1_dot`` is the x that keeps the angular momentum at zero, i.e. makes
+    ``tau_1 = 0``: ``psi_1_dot = -G^-1 b_1`` (no finite differences; the residual base torque is round-off).
+    The base orientation follows from ``(psi_1, psi_1_dot)`` at the samples by the 4th-order Magnus
+    scheme of :func:`magnus4`."""
 
-    def __init__(self, model=None, n_ctrl=64, N=200, batch=1, dtype=torch.float64, h_fd=1e-6):
+    def __init__(self, model=None, n_ctrl=64, N=200, batch=1, dtype=torch.float64):
         self.model = build_model(dtype) if model is None else model
         self.dtype = dtype
         self.con = Connection(self.model)
@@ -243,19 +306,14 @@ class ArmProblem:
                               start=torch.zeros(12, dtype=dtype), end=None, start_zero_derivs=2,
                               end_zero_derivs=2, dtype=dtype)
         self.segs = torch.tensor(hoop_segments(), dtype=dtype)
-        self.h_fd = h_fd
+        self.seg_dist = SegmentDistances(self.segs[:, 0], self.segs[:, 1])
         self.set_grid(N)
 
     def set_grid(self, N: int):
         if N % 2:
             raise ValueError(f"ArmProblem.set_grid: N must be even so that t = 1 s is a sample, got {N}")
         self.N, self.dt = N, T_END / N
-        tg = torch.linspace(0.0, T_END, N + 1, dtype=self.dtype)
-        c = math.sqrt(3.0) / 6.0
-        tgauss = torch.stack((tg[:-1] + self.dt * (0.5 - c), tg[:-1] + self.dt * (0.5 + c)), -1).reshape(-1)
-        ti = tg[1:-1]
-        self.t = tg
-        self.t_all = torch.cat((tg, tgauss, ti - self.h_fd, ti + self.h_fd))
+        self.t = torch.linspace(0.0, T_END, N + 1, dtype=self.dtype)
 
     def params(self):
         return [self.spline.free, self.spline.end_free]
@@ -268,8 +326,11 @@ class ArmProblem:
         Bm = sp.basis(torch.as_tensor(t, dtype=self.dtype), 0)[0]
         y = torch.as_tensor(shape, dtype=self.dtype)
         ns, ne = sp.n_start, sp.n_ctrl - sp.n_end
-        A = torch.cat((Bm[:, ns:ne], Bm[:, ne:].sum(-1, keepdim=True)), -1)
-        sol = torch.linalg.lstsq(A.expand(y.shape[0], *A.shape), y).solution
+        A = torch.cat((Bm[:, ns:ne], Bm[:, ne:].sum(-1, keepdim=True)), -1).double().numpy()
+        # numpy's least squares: torch's (MKL) gives run-to-run different last bits here, and the
+        # optimisation amplifies them; this keeps a seed's run reproducible
+        sol = torch.as_tensor(np.stack([np.linalg.lstsq(A, yb, rcond=None)[0] for yb in y.double().numpy()]),
+                              dtype=self.dtype)
         sp.free.copy_(sol[:, :-1])
         sp.end_free.copy_(sol[:, -1:])
 
@@ -290,25 +351,20 @@ class ArmProblem:
     def evaluate(self):
         """Per start and grid sample: base orientation R1, shape r, qd, qdd, tau, joint centres P,
         end effector, obstacle and pair distances."""
-        N, n1 = self.N, self.N + 1
-        r, rd, rdd = self.spline(self.t_all, 2)
+        r, rd, rdd = self.spline(self.t, 2)
         c = self.con(r, rd, rdd)
-        psi = c["psi1"]
-        pg = psi[:, :n1]
-        pga = psi[:, n1:n1 + 2 * N].reshape(-1, N, 2, 3)
-        pm, pp = psi[:, n1 + 2 * N:n1 + 3 * N - 1], psi[:, n1 + 3 * N - 1:]
-        Rs = prefix_products(magnus4(pga[..., 0, :], pga[..., 1, :], self.dt))
-        I = torch.eye(3, dtype=self.dtype).expand(Rs.shape[0], 1, 3, 3)
-        R1 = torch.cat((I, Rs), -3)
-        z = psi.new_zeros(psi.shape[0], 1, 3)
-        dpsi = torch.cat((z, (pp - pm) / (2 * self.h_fd), z), -2)
-        qd = torch.cat((pg, c["w"][:, :n1]), -1)
-        qdd = torch.cat((dpsi, c["dw"][:, :n1]), -1)
-        q0 = c["q"][:, :n1]  # no gravity: the torques do not depend on the base orientation
+        q0, psi, G = c["q"], c["psi1"], c["G"]  # no gravity: nothing depends on the base orientation
+        qd = torch.cat((psi, c["w"]), -1)
+        b = tc.inverse_dynamics(self.model, q0, qd, torch.cat((torch.zeros_like(psi), c["dw"]), -1))
+        dpsi = -torch.linalg.solve(G, b[..., :3, None])[..., 0]
+        qdd = torch.cat((dpsi, c["dw"]), -1)
         tau = tc.inverse_dynamics(self.model, q0, qd, qdd)
-        P = (R1[..., None, :, :] @ c["P"][:, :n1, :, :, None])[..., 0]
-        ee = (R1 @ c["ee"][:, :n1, :, None])[..., 0]
-        dobs = segment_distance(P[..., 1:, :], self.segs[:, 0], self.segs[:, 1])
+        steps = magnus4(psi[:, :-1], psi[:, 1:], dpsi[:, :-1], dpsi[:, 1:], self.dt)
+        I = torch.eye(3, dtype=self.dtype).expand(psi.shape[0], 1, 3, 3)
+        R1 = torch.cat((I, prefix_products(steps)), -3)
+        P = torch.einsum("...ij,...kj->...ki", R1, c["P"])  # world joint centres
+        ee = (R1 @ c["ee"][..., None])[..., 0]
+        dobs = self.seg_dist(P[..., 1:, :])
         return dict(R1=R1, r=q0[..., 3:], qd=qd, qdd=qdd, tau=tau, P=P, ee=ee, dobs=dobs,
                     dself=pair_distances(P))
 
@@ -357,24 +413,139 @@ def unwrap_rotvecs(r: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------------
-def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters: int, verbose=True):
+TOL = 1e-3  # optimiser tolerance on every (scaled) constraint
+STAGE1_TOL = 1e-2  # stage 1 ends when a start is this close (1 % of the tightened limits): stage 3 polishes
+
+
+class _Stopped(Exception):
+    """Raised from the optimiser's callback to end a stage early (another start is feasible)."""
+
+
+class StageResult(NamedTuple):
+    """Per start (*batch,): converged, cost, violation; the stage's outer iterations and evaluations."""
+    converged: torch.Tensor
+    cost: torch.Tensor
+    violation: torch.Tensor
+    n_outer: int
+    n_evals: int
+
+
+def solve_stage(prob: ArmProblem, method: str, weights: dict, outer: int, iters: int, verbose=True,
+                inner: str = "batched_lbfgs", label: str = "", stop=None, stop_tol: float = TOL):
     """One stage: penalty method or augmented Lagrangian (L-BFGS inner solves) over every start as one
-    batch; returns the result and the best start (feasible with least cost, else least violation)."""
+    batch; returns a :class:`StageResult` and the best start (feasible with least cost, else least
+    violation). ``stop(it, feasible) -> bool`` (shared with the processes solving the other starts, see
+    :class:`Rendezvous`): called after every outer iteration with whether a start here is feasible to
+    ``stop_tol``; the stage ends when it returns True (the first outer iteration at which any start
+    anywhere is)."""
+    calls, last = [0], {}
+
+    def fun():
+        calls[0] += 1
+        return prob.fun()
+
     def show(it, rec):
+        last.update(it=it, rec=rec)
         if verbose:
-            print(f"  outer {it}: t {rec['time']:.0f} s, worst " + ", ".join(
+            print(f"  {label}outer {it}: t {rec['time']:.0f} s, worst " + ", ".join(
                 f"{k} {np.round(v.numpy(), 3).tolist()}" for k, v in rec["violations"].items()), flush=True)
+        if stop is not None and stop(it, bool((rec["violation"] <= stop_tol).any())):
+            raise _Stopped
+
     B = prob.spline.free.shape[0]
     solver = penalty_method if method == "penalty" else augmented_lagrangian
     kw = dict(weight0=weights) if method == "penalty" else dict(rho0=weights)
-    res = solver(prob.fun, prob.params(), batch_shape=(B,), tol=1e-3, max_outer=outer, inner_iters=iters,
-                 progress=False, callback=show, growth=10.0, **kw)
-    best = int(torch.argmin(torch.where(res.converged, res.cost, 1e6 + res.violation)))
-    return res, best
+    try:
+        res = solver(fun, prob.params(), batch_shape=(B,), tol=TOL, max_outer=outer, inner_iters=iters,
+                     progress=False, callback=show, growth=10.0, inner=inner, **kw)
+        out = StageResult(res.converged, res.cost, res.violation, res.n_outer, calls[0])
+    except _Stopped:
+        rec = last["rec"]
+        out = StageResult(rec["violation"] <= stop_tol, rec["cost"], rec["violation"], last["it"] + 1, calls[0])
+    best = int(torch.argmin(torch.where(out.converged, out.cost, 1e6 + out.violation)))
+    return out, best
 
 
-W_STAGE1 = dict(via=1.0, end=1e-2, tau_base=1.0, tau_joints=10.0, obstacle=1e3, self=1e3)
-W_POLISH = dict(via=1e2, end=1.0, tau_base=1.0, tau_joints=1e2, obstacle=1e4, self=1e4)
+def stage1_starts(job, stop=None):
+    """Stage 1 (penalty method, 201 samples by default) for some of the random starts, as one batch; also
+    the body of a worker process. ``job``: dict of start indices, their initial shapes (k, 801, 12) on
+    ``linspace(0, 2, 801)``, N, outer and inner iterations, inner solver, threads, verbose. Returns one
+    dict per start (state, converged, cost, violation) and the stage's counters; ``stop`` as for
+    :func:`solve_stage`."""
+    torch.set_num_threads(job["threads"])
+    t0, c0 = time.perf_counter(), time.process_time()
+    prob = ArmProblem(build_model(), N=job["N"], batch=len(job["starts"]))
+    prob.set_shape(np.linspace(0.0, T_END, 801), job["shapes"])
+    label = f"starts {job['starts']}: " if job.get("label") else ""
+    res, _ = solve_stage(prob, "penalty", W_STAGE1, job["outer"], job["iters"], job["verbose"], job["inner"],
+                         label, stop, STAGE1_TOL)
+    out = [dict(start=s, state=prob.state(b), converged=bool(res.converged[b]), cost=float(res.cost[b]),
+                violation=float(res.violation[b])) for b, s in enumerate(job["starts"])]
+    return out, dict(outer=res.n_outer, evals=res.n_evals, wall=time.perf_counter() - t0,
+                     cpu=time.process_time() - c0)
+
+
+class Rendezvous:
+    """The stop rule of stage 1 across worker processes, deterministic: after outer iteration ``it`` each
+    worker posts whether one of its starts is feasible, waits until every worker has posted for ``it``,
+    and all stop if any start is feasible (the same iteration everywhere, whatever the timing)."""
+
+    def __init__(self, ctx, n_workers: int, max_outer: int):
+        self.n, self.m = n_workers, max_outer
+        self.flags = ctx.Array("b", n_workers * max_outer, lock=False)  # 0 pending, 1 infeasible, 2 feasible
+        self.worker = 0
+
+    def __call__(self, it: int, feasible: bool) -> bool:
+        self.flags[self.worker * self.m + it] = 2 if feasible else 1
+        while True:
+            got = [self.flags[w * self.m + it] for w in range(self.n)]
+            if all(got):
+                return 2 in got
+            time.sleep(0.002)
+
+
+def _stage1_worker(job, rendezvous, worker, results):
+    rendezvous.worker = worker
+    out = stage1_starts(job, rendezvous)
+    # numpy across processes (torch's shared-memory tensor pickling needs the sender alive)
+    for r in out[0]:
+        r["state"] = {k: (v.numpy() if isinstance(v, torch.Tensor) else v) for k, v in r["state"].items()}
+    results.put((worker, out))
+
+
+def run_stage1(jobs):
+    """``stage1_starts`` for every job: in this process for one job, else one spawned process per job
+    (the starts are independent problems: splitting them changes nothing but the wall time). Either
+    way the stage ends at the first outer iteration at which some start is feasible."""
+    if len(jobs) == 1:
+        return [stage1_starts(jobs[0], lambda it, feasible: feasible)]
+    import multiprocessing
+    import queue
+    ctx = multiprocessing.get_context("spawn")
+    rv, results = Rendezvous(ctx, len(jobs), max(j["outer"] for j in jobs)), ctx.Queue()
+    procs = [ctx.Process(target=_stage1_worker, args=(job, rv, w, results)) for w, job in enumerate(jobs)]
+    for p in procs:
+        p.start()
+    out = {}
+    try:
+        while len(out) < len(procs):
+            try:
+                w, r = results.get(timeout=0.5)
+                out[w] = r
+            except queue.Empty:
+                bad = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+                if bad:
+                    raise RuntimeError(f"a stage-1 worker process failed (exit code {bad[0]})") from None
+    finally:
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+    return [out[w] for w in range(len(jobs))]
+
+
+W_STAGE1 = dict(via=1.0, end=1.0, tau_base=1.0, tau_joints=10.0, obstacle=1e3, self=1e3)
+W_POLISH = dict(via=1e2, end=1e2, tau_base=1.0, tau_joints=1e2, obstacle=1e4, self=1e4)
 
 
 def constraint_report(model, t, q, qd, qdd, tau=None):
@@ -534,10 +705,15 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="save t, q, qd, qdd, tau (401 samples) to this .npz")
     ap.add_argument("--fig-dir", default=None, help="save figures here")
-    ap.add_argument("--starts", type=int, default=4, help="random shape loops solved as one batch in stage 1")
+    ap.add_argument("--starts", type=int, default=2,
+                    help="random shape loops solved in stage 1 (split over --workers)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stage1-outer", type=int, default=12, help="penalty updates in stage 1")
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per outer iteration")
+    ap.add_argument("--stage1-N", type=int, default=200, help="time steps in stage 1 (samples: N + 1)")
+    ap.add_argument("--stage2-outer", type=int, default=0, help="augmented-Lagrangian updates in stage 2 (0: skip)")
+    ap.add_argument("--final-outer", type=int, default=12, help="augmented-Lagrangian updates in stage 3")
+    ap.add_argument("--final-iters", type=int, default=60, help="L-BFGS iterations per update in stage 3")
     ap.add_argument("--init-shape", default=None,
                     help="start from saved shape control points (.pt) and run only the final stage")
     ap.add_argument("--save-shape", default=None, help="save the solved shape control points (.pt)")
@@ -547,57 +723,82 @@ def main(argv=None):
     ap.add_argument("--no-mujoco", action="store_true")
     ap.add_argument("--no-progress", action="store_true", help="do not print the outer iterations")
     ap.add_argument("--strict", action="store_true", help="exit 1 if a constraint is not met")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch intra-op threads for the run (torch.set_num_threads, process-wide; default 1, "
+    ap.add_argument("--inner", choices=("lbfgs", "batched_lbfgs"), default="batched_lbfgs",
+                    help="inner solver: one L-BFGS per start (default), or torch's L-BFGS on their sum")
+    ap.add_argument("--workers", type=int, default=2,
+                    help="processes sharing the stage-1 starts (default 2: both cores; 1: all in this process)")
+    ap.add_argument("--threads", type=int, default=2,
+                    help="torch intra-op threads (torch.set_num_threads, process-wide; default 2: both cores, "
                          "as the timings in README.md)")
     args = ap.parse_args(argv)
     if args.threads < 1:
         ap.error(f"--threads must be >= 1, got {args.threads}")
-    if torch.get_num_threads() != args.threads:
-        print(f"torch.set_num_threads({args.threads}): the process-wide torch thread count, was "
-              f"{torch.get_num_threads()} (--threads to change)")
-        torch.set_num_threads(args.threads)
+    if args.workers < 1:
+        ap.error(f"--workers must be >= 1, got {args.workers}")
+    torch.set_num_threads(args.threads)
+    print(f"torch threads: {torch.get_num_threads()} (OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}), "
+          f"stage-1 worker processes: {max(1, min(args.workers, args.starts))}", flush=True)
     torch.manual_seed(args.seed)
     verbose = not args.no_progress
     if args.quick and args.init_shape is None:
         args.init_shape = SHAPE_PATH
-    final_outer, final_iters = (2, 40) if args.quick else (10, args.iters)
+    final_outer, final_iters = (2, 40) if args.quick else (args.final_outer, args.final_iters)
 
     model = build_model()
     timings, iters = {}, {}
-    t_solve = time.perf_counter()
+    t_solve, c_solve = time.perf_counter(), time.process_time()
+
+    def run_stage(name, prob, method, weights, outer, n_iters):
+        t0, c0 = time.perf_counter(), time.process_time()
+        res, best = solve_stage(prob, method, weights, outer, n_iters, verbose, args.inner)
+        timings[name] = (time.perf_counter() - t0, time.process_time() - c0)
+        iters[name] = (res.n_outer, res.n_evals)
+        print(f"{name}: {timings[name][0]:.1f} s, best start {best}, violation {float(res.violation[best]):.3g}",
+              flush=True)
+        return prob.state(best)
+
     if args.init_shape is None:
-        prob = ArmProblem(model, N=200, batch=args.starts)
         tf = np.linspace(0.0, T_END, 801)
         rng = np.random.default_rng(args.seed)
-        prob.set_shape(tf, np.stack([initial_shape(tf, rng) for _ in range(args.starts)]))
-        print(f"stage 1: penalty + L-BFGS, {args.starts} random starts, 201 samples", flush=True)
-        t0 = time.perf_counter()
-        res, best = solve_stage(prob, "penalty", W_STAGE1, args.stage1_outer, args.iters, verbose)
-        timings["stage 1"], iters["stage 1"] = time.perf_counter() - t0, (res.n_outer, res.n_evals)
-        st = prob.state(best)
-        print(f"stage 1: {timings['stage 1']:.1f} s, best start {best}, violation {float(res.violation[best]):.3g}")
-        prob = ArmProblem(model, N=200, batch=2)
-        prob.load_state(st, perturb=1e-3, seed=args.seed)
-        print("stage 2: augmented Lagrangian from the best start (+ a perturbed copy), 201 samples", flush=True)
-        t0 = time.perf_counter()
-        res, best = solve_stage(prob, "al", W_POLISH, 10, args.iters, verbose)
-        timings["stage 2"], iters["stage 2"] = time.perf_counter() - t0, (res.n_outer, res.n_evals)
-        st = prob.state(best)
-        print(f"stage 2: {timings['stage 2']:.1f} s, best start {best}, violation {float(res.violation[best]):.3g}")
+        shapes = np.stack([initial_shape(tf, rng) for _ in range(args.starts)])
+        chunks = np.array_split(np.arange(args.starts), max(1, min(args.workers, args.starts)))
+        jobs = [dict(starts=c.tolist(), shapes=shapes[c], N=args.stage1_N, outer=args.stage1_outer,
+                     iters=args.iters, inner=args.inner, verbose=verbose, label=len(chunks) > 1,
+                     threads=args.threads if len(chunks) == 1 else 1) for c in chunks]
+        where = f"{len(jobs)} worker processes" if len(jobs) > 1 else "this process"
+        print(f"stage 1: penalty + L-BFGS, {args.starts} random starts, {args.stage1_N + 1} samples, in {where}",
+              flush=True)
+        t0, c0 = time.perf_counter(), time.process_time()
+        results = run_stage1(jobs)
+        starts = sorted((r for rs, _ in results for r in rs), key=lambda r: r["start"])
+        best = min(starts, key=lambda r: (r["violation"], r["cost"]))  # the nearest to feasible
+        st = {k: (torch.as_tensor(v) if isinstance(v, np.ndarray) else v) for k, v in best["state"].items()}
+        counters = [c for _, c in results]
+        stage1_parent_cpu = time.process_time() - c0  # the workers' CPU time is added to it below
+        timings["stage 1"] = (time.perf_counter() - t0,
+                              stage1_parent_cpu + (sum(c["cpu"] for c in counters) if len(jobs) > 1 else 0.0))
+        iters["stage 1"] = (max(c["outer"] for c in counters), sum(c["evals"] for c in counters))
+        print(f"stage 1: {timings['stage 1'][0]:.1f} s, violation per start "
+              f"{[round(r['violation'], 4) for r in starts]}, best start {best['start']}", flush=True)
+        if args.stage2_outer > 0:
+            prob = ArmProblem(model, N=200, batch=2)
+            prob.load_state(st, perturb=1e-3, seed=args.seed)
+            print("stage 2: augmented Lagrangian from the best start (+ a perturbed copy), 201 samples", flush=True)
+            st = run_stage("stage 2", prob, "al", W_POLISH, args.stage2_outer, args.iters)
     else:
         st = torch.load(args.init_shape)
         print(f"initial shape from {args.init_shape}")
     prob = ArmProblem(model, n_ctrl=int(st["n_ctrl"]), N=400, batch=1)
     prob.load_state(st)
     print("stage 3: augmented Lagrangian, 401 samples", flush=True)
-    t0 = time.perf_counter()
-    res, best = solve_stage(prob, "al", W_POLISH, final_outer, final_iters, verbose)
-    timings["stage 3"], iters["stage 3"] = time.perf_counter() - t0, (res.n_outer, res.n_evals)
+    run_stage("stage 3", prob, "al", W_POLISH, final_outer, final_iters)
     solve_time = time.perf_counter() - t_solve
+    solve_cpu = time.process_time() - c_solve + (timings["stage 1"][1] - stage1_parent_cpu
+                                                 if "stage 1" in timings else 0.0)
     for k, v in timings.items():
-        print(f"{k}: {v:.1f} s, {iters[k][0]} outer iterations, {iters[k][1]} objective evaluations")
-    print(f"solve time {solve_time:.1f} s")
+        print(f"{k}: {v[0]:.1f} s wall, {v[1]:.1f} s CPU, {iters[k][0]} outer iterations, {iters[k][1]} objective "
+              "evaluations")
+    print(f"solve time {solve_time:.1f} s wall, {solve_cpu:.1f} s CPU ({torch.get_num_threads()} threads)")
     if args.save_shape:
         torch.save(prob.state(0), args.save_shape)
         print(f"saved shape control points to {args.save_shape}")

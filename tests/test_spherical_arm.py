@@ -3,8 +3,8 @@ momentum identity the construction relies on, the zero-momentum connection (angu
 torque ~0 by torch_cmtm and by MuJoCo), the Magnus integration of the base against a fine reference,
 and a shortened end-to-end run.
 
-The full solve from random starts is the README command (``python examples/spherical_arm.py``, about
-9 minutes on one core); the end-to-end test here polishes its stored result
+The full solve from random starts is the README command (``python examples/spherical_arm.py``, well
+under 90 s on this 2-core machine); the end-to-end test here polishes its stored result
 (``examples/data/spherical_arm_shape.pt``, written by that command's ``--save-shape``) through the
 example's own final stage (``--quick``) and asserts every constraint on the saved output, recomputed
 independently (torch_cmtm and MuJoCo inverse dynamics, MuJoCo kinematics, distances from scratch)."""
@@ -186,9 +186,10 @@ def test_connection_zero_momentum_and_base_torque(model):
 
 
 def test_magnus_matches_fine_reference(model):
-    """Base orientation by the 4th-order Magnus scheme vs a reference: exponential midpoint rule (2nd
-    order, a different scheme) on 40000 steps of the same connection (itself within ~1e-7 of 80000
-    steps); the Magnus error shrinks ~16x when the step halves (200 -> 400 steps)."""
+    """Base orientation by the example's 4th-order Magnus scheme (Hermite data: psi_1 and its exact rate
+    at the samples) vs a reference: exponential midpoint rule (2nd order, a different scheme) on 40000
+    steps of the same connection (itself within ~1e-7 of 80000 steps); the Magnus error shrinks ~16x
+    when the step halves (400 -> 800 steps; 200 steps are within 2e-4)."""
     prob = _random_shape_problem(model, N=200)
     with torch.no_grad():
         Nref = 40000
@@ -199,11 +200,27 @@ def test_magnus_matches_fine_reference(model):
         Rref = sa.prefix_products(steps)[(Nref // 200) - 1::Nref // 200].numpy()   # t_k, k = 1..200
         R200 = prob.samples(0, 200)["R1"][1:]
         R400 = prob.samples(0, 400)["R1"][2::2]
-    err200, err400 = np.abs(R200 - Rref).max(), np.abs(R400 - Rref).max()
+        R800 = prob.samples(0, 800)["R1"][4::4]
+    err200, err400, err800 = (np.abs(R - Rref).max() for R in (R200, R400, R800))
     total_turn = float(so3.log(torch.as_tensor(R200[-1])).norm())
     assert total_turn > 0.1  # the base really turns
-    assert err200 < 2e-5 and err400 < 1e-6, (err200, err400)
-    assert err200 / err400 > 10.0, (err200, err400)
+    assert err200 < 2e-4 and err400 < 2e-5 and err800 < 1e-6, (err200, err400, err800)
+    assert err200 / err400 > 10.0 and err400 / err800 > 10.0, (err200, err400, err800)
+
+
+def test_hot_loop_takes_the_cpp_path(model, monkeypatch):
+    """One objective evaluation of the optimiser (forward and backward) runs torch_cmtm's C++ kernels and
+    analytic backward only: the pure-torch recursions are made to raise (tests/fastpath.py)."""
+    if not tc._cpp.available():
+        pytest.skip("C++ extension not available")
+    from fastpath import forbid_torch_recursion
+    prob = _random_shape_problem(model, N=40)
+    forbid_torch_recursion(monkeypatch)
+    cost, g = prob.fun()
+    loss = cost.sum() + sum(torch.relu(v).square().sum() for v in g.values())
+    loss.backward()
+    for p in prob.params():
+        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().max() > 0
 
 
 def test_bad_grid_raises(model):
