@@ -15,10 +15,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
           pybind11::arg("ints"), pybind11::arg("reals"), pybind11::arg("q"), pybind11::arg("qd"),
           pybind11::arg("qdd"));
   mod.def("rnea", &tcm::rnea, "Fused inverse dynamics tau (N, nv)", pybind11::arg("ints"), pybind11::arg("reals"),
-          pybind11::arg("q"), pybind11::arg("qd"), pybind11::arg("qdd"), pybind11::arg("base_acc"));
+          pybind11::arg("q"), pybind11::arg("qd"), pybind11::arg("qdd"), pybind11::arg("base_acc"),
+          pybind11::arg("f_ext") = pybind11::none());
   mod.def("external_wrench", &tcm::external_wrench, "External wrench F_ex (N, 6), Eq. 39", pybind11::arg("ints"),
           pybind11::arg("reals"), pybind11::arg("q"), pybind11::arg("qd"), pybind11::arg("qdd"),
-          pybind11::arg("base_acc"));
+          pybind11::arg("base_acc"), pybind11::arg("f_ext") = pybind11::none());
   mod.def("mass_matrix", &tcm::mass_matrix, "Joint-space inertia matrix (N, nv, nv) by CRBA",
           pybind11::arg("ints"), pybind11::arg("reals"), pybind11::arg("q"));
 }

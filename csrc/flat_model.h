@@ -17,6 +17,7 @@
 #include <c10/util/Exception.h>
 
 #include <cstdint>
+#include <optional>
 
 namespace tcm {
 
@@ -153,6 +154,21 @@ inline at::Tensor check_base_acc(const at::Tensor& ba, const char* fn, int64_t N
     *stride = 6;
   }
   return ba.contiguous();
+}
+
+// Optional external wrenches f_ext (N, nb, 6), body frame, [force; moment] about the body origin.
+// Returns them contiguous, or an undefined tensor when absent.
+inline at::Tensor check_f_ext(const std::optional<at::Tensor>& f_ext, const char* fn, int64_t N,
+                              const at::Tensor& ints, const at::Tensor& reals) {
+  if (!f_ext.has_value() || !f_ext->defined()) return at::Tensor();
+  const at::Tensor& f = *f_ext;
+  const int64_t nb = ints.data_ptr<int64_t>()[0];
+  TORCH_CHECK(f.device().is_cpu(), fn, ": f_ext must be a CPU tensor, got device ", f.device());
+  TORCH_CHECK(f.scalar_type() == reals.scalar_type(), fn, ": f_ext has dtype ", f.scalar_type(),
+              " but the model is ", reals.scalar_type());
+  TORCH_CHECK(f.dim() == 3 && f.size(0) == N && f.size(1) == nb && f.size(2) == 6, fn, ": f_ext has shape ",
+              f.sizes(), ", expected (", N, ", ", nb, ", 6)");
+  return f.contiguous();
 }
 
 // The inputs of every kernel that runs the forward recursion: q, qd, qdd (N, nv) and the base

@@ -183,7 +183,7 @@ void dynamics_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* Rw, co
 // (forward_sample of recursion.h), so no per-body state tensor is materialised.
 template <typename T>
 void rnea_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
-                           int64_t ba_stride, T* out, T* wr) {
+                           int64_t ba_stride, const T* fext, T* out, T* wr) {
   const int64_t nb = m.nb, nv = m.nv;
   std::vector<int64_t> end, vend;
   der::subtree_ends(m, end, vend);
@@ -194,7 +194,7 @@ void rnea_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T
       *vp = a + 6 * nb, *ap = vp + 6 * nb, *fj = ap + 6 * nb;
     for (int64_t n = begin; n < stop; ++n) {
       forward_sample<T>(m, q + nv * n, qd + nv * n, qdd + nv * n, ba + ba_stride * n, R, p, Rr, pr, v, a, vp, ap,
-                        nullptr, fj);
+                        nullptr, fj, fext ? fext + 6 * nb * n : nullptr);
       dynamics_jacobians_sample(m, vend.data(), R, p, v, vp, ap, fj, qd + nv * n, Mg, Dg, Row, Sw, Col,
                                 out + 3 * nv * nv * n, wr + 18 * nv * n);
     }
@@ -322,9 +322,11 @@ std::tuple<at::Tensor, at::Tensor> dynamics_jacobians(const at::Tensor& ints, co
 
 std::tuple<at::Tensor, at::Tensor> rnea_jacobians(const at::Tensor& ints, const at::Tensor& reals,
                                                   const at::Tensor& q_, const at::Tensor& qd_,
-                                                  const at::Tensor& qdd_, const at::Tensor& base_acc_) {
+                                                  const at::Tensor& qdd_, const at::Tensor& base_acc_,
+                                                  const std::optional<at::Tensor>& f_ext_) {
   const char* fn = "torch_cmtm.rnea_jacobians";
   const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_);
+  const at::Tensor fext = check_f_ext(f_ext_, fn, in.N, ints, reals);
   const int64_t N = in.N, nv = in.nv, bas = in.ba_stride;
   const at::Tensor &q = in.q, &qd = in.qd, &qdd = in.qdd, &ba = in.ba;
   at::Tensor out = at::empty({N, 3, nv, nv}, qd.options());
@@ -332,7 +334,8 @@ std::tuple<at::Tensor, at::Tensor> rnea_jacobians(const at::Tensor& ints, const 
   AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_rnea_jacobians", [&] {
     const auto m = view_model<scalar_t>(ints, reals);
     auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
-    rnea_jacobians_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, P(out), P(wr));
+    rnea_jacobians_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, fext.defined() ? P(fext) : nullptr,
+                                    P(out), P(wr));
   });
   return {out, wr};
 }
@@ -356,8 +359,8 @@ at::Tensor state_jacobians(const at::Tensor& ints, const at::Tensor& reals, cons
 TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
   m.def("dynamics_jacobians(Tensor ints, Tensor reals, Tensor R, Tensor p, Tensor v, Tensor vp, Tensor ap, "
         "Tensor fj, Tensor qd) -> (Tensor, Tensor)");
-  m.def("rnea_jacobians(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc) "
-        "-> (Tensor, Tensor)");
+  m.def("rnea_jacobians(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc, "
+        "Tensor? f_ext=None) -> (Tensor, Tensor)");
   m.def("state_jacobians(Tensor ints, Tensor reals, Tensor Rr, Tensor pr, Tensor vp, Tensor ap, Tensor qd) "
         "-> Tensor");
 }

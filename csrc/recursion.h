@@ -133,10 +133,11 @@ inline void body_force(const FlatModel<T>& m, int64_t b, const T* v, const T* a,
 // One sample of the forward pass (kinematics.body_states, then dynamics.body_forces when fj is not
 // null): relative poses Rr/pr, twists v, accelerations a, the parent's motion vp/ap seen in each body,
 // world poses when R/p are not null, vp/ap when not null, inertial forces when f is not null (fj needs them: f may be null
-// only if the caller does not want them kept). Arrays are nb x {9, 3, 6} for this sample.
+// only if the caller does not want them kept). Arrays are nb x {9, 3, 6} for this sample. fext (nb x 6,
+// may be null): external body-frame wrenches subtracted from the inertial forces (f = M dv - [v .]^T M v - fext).
 template <typename T>
 inline void forward_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* qdd, const T* ba, T* R, T* p,
-                           T* Rr, T* pr, T* v, T* a, T* vp, T* ap, T* f, T* fj) {
+                           T* Rr, T* pr, T* v, T* a, T* vp, T* ap, T* f, T* fj, const T* fext = nullptr) {
   const int64_t nb = m.nb;
   for (int64_t b = 0; b < nb; ++b) {
     const int64_t s = m.q_start[b], par = m.parent[b];
@@ -159,6 +160,8 @@ inline void forward_sample(const FlatModel<T>& m, const T* q, const T* qd, const
                 v + 6 * b, a + 6 * b);
     if (fj != nullptr) {  // Eq. (18) while the body's motion is in registers
       body_force(m, b, v + 6 * b, a + 6 * b, fj + 6 * b);
+      if (fext != nullptr)
+        for (int i = 0; i < 6; ++i) fj[6 * b + i] -= fext[6 * b + i];
       if (f != nullptr) sm::copy6(fj + 6 * b, f + 6 * b);
     }
   }

@@ -104,9 +104,13 @@ void dynamics_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* Rr, const T*
 
 // rnea_vjp: the same VJP, recomputing the forward states of each sample into a per-chunk scratch
 // (checkpointing): the autograd Function then saves only (q, qd, qdd) and the forward is the fused rnea.
+// With external wrenches fext (N, nb, 6) the joint forces include them (that is all the q-derivative
+// needs), and g_fext (N, nb, 6), when not null, receives the force cotangents lambda (d tau / d fext_b =
+// -(...) so the caller negates: the cotangent of fext_b is -lambda_b).
 template <typename T>
 void rnea_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
-                     int64_t ba_stride, const T* gtau, const T* gF, T* gq, T* gqd, T* gqdd) {
+                     int64_t ba_stride, const T* gtau, const T* gF, const T* fext, T* gq, T* gqd, T* gqdd,
+                     T* glam) {
   const int64_t nb = m.nb, nv = m.nv;
   at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
     std::vector<T> buf(66 * nb);
@@ -115,18 +119,19 @@ void rnea_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, 
     const T zero6[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
     for (int64_t n = begin; n < end; ++n) {
       forward_sample<T>(m, q + nv * n, qd + nv * n, qdd + nv * n, ba + ba_stride * n, nullptr, nullptr, Rr, pr, v,
-                        a, vp, ap, nullptr, fj);
+                        a, vp, ap, nullptr, fj, fext ? fext + 6 * nb * n : nullptr);
       dynamics_vjp_sample(m, Rr, pr, v, vp, ap, fj, qd + nv * n, gtau ? gtau + nv * n : nullptr,
                           gF ? gF + 6 * n : zero6, scratch, gq + nv * n, gqd + nv * n, gqdd + nv * n);
+      if (glam != nullptr)  // the scratch starts with lambda (dynamics_vjp_sample)
+        for (int64_t i = 0; i < 6 * nb; ++i) glam[6 * nb * n + i] = scratch[i];
     }
   });
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> rnea_vjp(const at::Tensor& ints, const at::Tensor& reals,
-                                                        const at::Tensor& q_, const at::Tensor& qd_,
-                                                        const at::Tensor& qdd_, const at::Tensor& base_acc_,
-                                                        const std::optional<at::Tensor>& g_tau,
-                                                        const std::optional<at::Tensor>& g_F) {
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> rnea_vjp(
+    const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q_, const at::Tensor& qd_,
+    const at::Tensor& qdd_, const at::Tensor& base_acc_, const std::optional<at::Tensor>& g_tau,
+    const std::optional<at::Tensor>& g_F, const std::optional<at::Tensor>& f_ext_) {
   const char* fn = "torch_cmtm.rnea_vjp";
   const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_);
   const int64_t N = in.N, nv = in.nv, bas = in.ba_stride;
@@ -134,15 +139,20 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> rnea_vjp(const at::Tensor& ints, 
   at::Tensor gt, gF;
   if (g_tau.has_value()) gt = check_joint_input(*g_tau, fn, "g_tau", N, nv, reals);
   if (g_F.has_value()) gF = check_joint_input(*g_F, fn, "g_F", N, 6, reals);
+  const at::Tensor fext = check_f_ext(f_ext_, fn, N, ints, reals);
+  const int64_t nb = ints.data_ptr<int64_t>()[0];
   at::Tensor gq = at::empty({N, nv}, qd.options()), gqd = at::empty({N, nv}, qd.options()),
              gqdd = at::empty({N, nv}, qd.options());
+  // lambda only when external wrenches are given (their cotangent); else an empty tensor
+  at::Tensor glam = fext.defined() ? at::empty({N, nb, 6}, qd.options()) : at::empty({0}, qd.options());
   AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_rnea_vjp", [&] {
     const auto m = view_model<scalar_t>(ints, reals);
     auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
     rnea_vjp_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, gt.defined() ? P(gt) : nullptr,
-                              gF.defined() ? P(gF) : nullptr, P(gq), P(gqd), P(gqdd));
+                              gF.defined() ? P(gF) : nullptr, fext.defined() ? P(fext) : nullptr, P(gq), P(gqd),
+                              P(gqdd), fext.defined() ? P(glam) : nullptr);
   });
-  return {gq, gqd, gqdd};
+  return {gq, gqd, gqdd, glam};
 }
 
 // Cotangent of the local tangent -> cotangent of the coordinates (autograd.tangent_to_coordinate_grad):
@@ -281,7 +291,7 @@ TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
         "Tensor fj, Tensor qd, Tensor? g_tau, Tensor? g_F) -> (Tensor, Tensor, Tensor)");
   m.def("coordinate_grad(Tensor ints, Tensor reals, Tensor q, Tensor g) -> Tensor");
   m.def("rnea_vjp(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc, Tensor? g_tau, "
-        "Tensor? g_F) -> (Tensor, Tensor, Tensor)");
+        "Tensor? g_F, Tensor? f_ext=None) -> (Tensor, Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(torch_cmtm, CPU, m) {

@@ -163,6 +163,24 @@ def _base_acc(fn: str, base_acc: torch.Tensor, batch, N: int) -> torch.Tensor:
     return ba.reshape(N, 6)
 
 
+def _f_ext(fn: str, m, f_ext, batch, N: int):
+    """External wrenches (..., nb, 6) as the kernels' contiguous (N, nb, 6), or None."""
+    if f_ext is None:
+        return None
+    if not isinstance(f_ext, torch.Tensor):
+        raise TypeError(f"{fn}: f_ext must be a tensor, got {type(f_ext).__name__}")
+    if f_ext.shape[-2:] != (m.nb, 6):
+        raise ValueError(f"{fn}: f_ext has shape {tuple(f_ext.shape)}, expected (..., {m.nb}, 6)")
+    if torch.is_grad_enabled() and f_ext.requires_grad:
+        raise RuntimeError(f"{fn}: the C++ kernels are not differentiable; f_ext requires grad")
+    try:
+        f = torch.broadcast_to(f_ext, tuple(batch) + (m.nb, 6))
+    except RuntimeError as e:
+        raise ValueError(f"{fn}: f_ext of shape {tuple(f_ext.shape)} does not broadcast to the batch shape "
+                         f"{tuple(batch)}") from e
+    return f.reshape(N, m.nb, 6).contiguous()
+
+
 def forward(m, q, qd, qdd, base_acc, with_forces: bool = False):
     """``(BodyStates, Forces or None)`` as ``kinematics.body_states`` / ``dynamics.body_forces``."""
     from .algorithms.dynamics import Forces
@@ -189,20 +207,23 @@ def link_kinematics(m, q, qd, qdd):
             a.reshape(batch + (L, 6)))
 
 
-def rnea(m, q, qd, qdd, base_acc):
-    """Joint torques ``tau`` (..., nv) (Eq. 36) by the fused C++ recursion."""
+def rnea(m, q, qd, qdd, base_acc, f_ext=None):
+    """Joint torques ``tau`` (..., nv) (Eq. 36) by the fused C++ recursion; ``f_ext`` (..., nb, 6) optional
+    body-frame external wrenches (subtracted from each body's inertial force)."""
     batch, (q2, qd2, qdd2) = _prep("rnea", m, q, qd, qdd)
     ints, reals = flat_model(m)
     ba = _base_acc("rnea", base_acc, batch, q2.shape[0])
-    return _C.rnea(ints, reals, q2, qd2, qdd2, ba).reshape(batch + (m.nv,))
+    fe = _f_ext("rnea", m, f_ext, batch, q2.shape[0])
+    return _C.rnea(ints, reals, q2, qd2, qdd2, ba, fe).reshape(batch + (m.nv,))
 
 
-def external_wrench(m, q, qd, qdd, base_acc):
-    """``F_ex`` (..., 6) of Eq. (39), world frame about the origin."""
+def external_wrench(m, q, qd, qdd, base_acc, f_ext=None):
+    """``F_ex`` (..., 6) of Eq. (39), world frame about the origin (``f_ext`` as in :func:`rnea`)."""
     batch, (q2, qd2, qdd2) = _prep("external_wrench", m, q, qd, qdd)
     ints, reals = flat_model(m)
     ba = _base_acc("external_wrench", base_acc, batch, q2.shape[0])
-    return _C.external_wrench(ints, reals, q2, qd2, qdd2, ba).reshape(batch + (6,))
+    fe = _f_ext("external_wrench", m, f_ext, batch, q2.shape[0])
+    return _C.external_wrench(ints, reals, q2, qd2, qdd2, ba, fe).reshape(batch + (6,))
 
 
 def mass_matrix(m, q):

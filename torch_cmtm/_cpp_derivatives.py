@@ -141,14 +141,20 @@ def _state_args(fn: str, model: Model, q, qd, qdd, base_acc):
 
 
 def rnea_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
-             g_tau: Optional[torch.Tensor], g_F: Optional[torch.Tensor]):
+             g_tau: Optional[torch.Tensor], g_F: Optional[torch.Tensor], f_ext: Optional[torch.Tensor] = None):
     """:func:`dynamics_vjp` from the inputs: each sample's forward states are recomputed in a scratch
-    buffer (checkpointing), so the autograd Function saves only (q, qd, qdd). Each result is (..., nv)."""
+    buffer (checkpointing), so the autograd Function saves only (q, qd, qdd). Each result is (..., nv).
+
+    With external wrenches ``f_ext`` (..., nb, 6) (body frame, subtracted from the inertial forces) a fourth
+    result is returned: their cotangent ``g_fext`` (..., nb, 6) (minus the force cotangents lambda of
+    :func:`torch_cmtm.algorithms.derivatives.force_cotangents`)."""
     batch, F, args = _state_args("torch_cmtm rnea_vjp", model, q, qd, qdd, base_acc)
     gt = None if g_tau is None else F("g_tau", g_tau, (model.nv,))
     gF = None if g_F is None else F("g_F", g_F, (6,))
-    out = torch.ops.torch_cmtm.rnea_vjp(*args, gt, gF)
-    return tuple(o.reshape(batch + (model.nv,)) for o in out)
+    fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
+    gq, gqd, gqdd, lam = torch.ops.torch_cmtm.rnea_vjp(*args, gt, gF, fe)
+    out = tuple(o.reshape(batch + (model.nv,)) for o in (gq, gqd, gqdd))
+    return out if f_ext is None else out + (-lam.reshape(batch + (model.nb, 6)),)
 
 
 def coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -162,11 +168,13 @@ def coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Ten
     return out.reshape(batch + (model.nq,))
 
 
-def rnea_jacobians(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor):
+def rnea_jacobians(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
+                   f_ext: Optional[torch.Tensor] = None):
     """:func:`dynamics_jacobians` from the inputs, the forward states computed per sample in C++:
-    ``(dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``."""
-    batch, _, args = _state_args("torch_cmtm rnea_jacobians", model, q, qd, qdd, base_acc)
-    dtau, dF = torch.ops.torch_cmtm.rnea_jacobians(*args)
+    ``(dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``; ``f_ext`` (..., nb, 6) optional body-frame wrenches."""
+    batch, F, args = _state_args("torch_cmtm rnea_jacobians", model, q, qd, qdd, base_acc)
+    fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
+    dtau, dF = torch.ops.torch_cmtm.rnea_jacobians(*args, fe)
     nv = model.nv
     return dtau.reshape(batch + (3, nv, nv)), dF.reshape(batch + (3, 6, nv))
 

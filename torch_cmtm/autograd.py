@@ -107,23 +107,26 @@ class KinematicsFn(torch.autograd.Function):
 
 
 class DynamicsFn(torch.autograd.Function):
-    """(q, qd, qdd) -> (tau, F_ex) with the base acceleration ``[-g; 0]`` (not differentiated).
+    """(q, qd, qdd[, f_ext]) -> (tau, F_ex) with the base acceleration ``[-g; 0]`` (not differentiated).
 
-    ``which`` ("tau", "wrench" or "both") says which outputs the caller uses. On the C++ path the forward
-    is the fused recursion and the backward recomputes the states per sample (nothing but the inputs is
-    saved); on the torch path the forward states are saved for the backward.
+    ``which`` ("tau", "wrench" or "both") says which outputs the caller uses. ``f_ext`` (..., nb, 6),
+    optional (pass it only when there are external wrenches): body-frame wrenches subtracted from each
+    body's inertial force; its cotangent is minus the force cotangents of the force balance
+    (``derivatives.force_cotangents``), and it enters the q-derivative through the joint forces. On the C++
+    path the forward is the fused recursion and the backward recomputes the states per sample (nothing but
+    the inputs is saved); on the torch path the forward states are saved for the backward.
     """
 
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(q, qd, qdd, model, base_acc, which):
+    def forward(q, qd, qdd, model, base_acc, which, f_ext=None):
         impl = _forward_impl()
-        if impl.fused_dynamics_ok(q, qd, qdd):
-            tau = impl._cpp.rnea(model, q, qd, qdd, base_acc) if which != "wrench" else q.new_empty(0)
-            F = impl._cpp.external_wrench(model, q, qd, qdd, base_acc) if which != "tau" else q.new_empty(0)
+        if impl.fused_dynamics_ok(q, qd, qdd, f_ext):
+            tau = impl._cpp.rnea(model, q, qd, qdd, base_acc, f_ext) if which != "wrench" else q.new_empty(0)
+            F = impl._cpp.external_wrench(model, q, qd, qdd, base_acc, f_ext) if which != "tau" else q.new_empty(0)
             return (tau, F)
-        bs, fr = impl.forward_states(model, q, qd, qdd, base_acc, with_forces=True)
+        bs, fr = impl.forward_states(model, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
         from .algorithms.dynamics import external_wrench_from, torques_from
         tau = torques_from(model, fr.fj)
         F = external_wrench_from(model, bs, fr.fj)
@@ -131,27 +134,37 @@ class DynamicsFn(torch.autograd.Function):
 
     @staticmethod
     def setup_context(ctx, inputs, output):
-        q, qd, qdd, model, base_acc, which = inputs
+        q, qd, qdd, model, base_acc, which = inputs[:6]
+        f_ext = inputs[6] if len(inputs) > 6 else None
         ctx.model = model
+        ctx.n_inputs = len(inputs)
+        ctx.has_f_ext = f_ext is not None
         ctx.set_materialize_grads(False)  # the saved intermediates never get (zero-filled) grads
         ctx.mark_non_differentiable(*output[2:])
         ctx.recompute = len(output) == 2
-        ctx.save_for_backward(q, qd, qdd, base_acc, *output[2:])
+        ctx.save_for_backward(q, qd, qdd, base_acc, f_ext, *output[2:])
 
     @staticmethod
     def backward(ctx, g_tau, g_F, *unused):
         _check_no_double_backward(g_tau, g_F)
-        q, qd, qdd, base_acc, *saved = ctx.saved_tensors
+        q, qd, qdd, base_acc, f_ext, *saved = ctx.saved_tensors
+        pad = (None,) * (ctx.n_inputs - 3)
         if g_tau is None and g_F is None:
-            return None, None, None, None, None, None
+            return (None, None, None) + pad
         m = ctx.model
         impl = _forward_impl()
-        if ctx.recompute and impl.fused_dynamics_ok(q, qd, qdd, g_tau, g_F):
-            gq, gqd, gqdd = impl._cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F)
+        g_fext = None
+        if ctx.recompute and impl.fused_dynamics_ok(q, qd, qdd, g_tau, g_F, f_ext):
+            out = impl._cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext)
+            gq, gqd, gqdd = out[:3]
+            g_fext = out[3] if f_ext is not None else None
         else:
             if ctx.recompute:  # saved nothing (C++ forward) but cannot use the C++ backward here
-                bs, fr = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=True)
+                bs, fr = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
             else:
                 bs, fr = BodyStates(*saved[:8]), Forces(None, saved[8])
             gq, gqd, gqdd = impl.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
-        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None
+            if f_ext is not None and ctx.needs_input_grad[6]:
+                g_fext = impl.f_ext_vjp(m, bs, g_tau, g_F)
+        grads = (tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None)
+        return grads + ((g_fext,) if ctx.n_inputs > 6 else ())

@@ -83,13 +83,18 @@ def _twin(*ts) -> bool:
 
 # ---- primitives used by the autograd Functions ------------------------------------------------------
 
-def forward_states(m, q, qd, qdd, base_acc, with_forces: bool):
-    """Values of one forward pass (no autograd graph): body states and, if asked, forces."""
+def forward_states(m, q, qd, qdd, base_acc, with_forces: bool, f_ext=None):
+    """Values of one forward pass (no autograd graph): body states and, if asked, forces (with the
+    external wrenches ``f_ext`` (..., nb, 6) subtracted, when given)."""
     if uses_cpp(q) and hasattr(_cpp, "forward"):
-        return _cpp.forward(m, q, qd, qdd, base_acc, with_forces)
+        if f_ext is None or not with_forces:
+            return _cpp.forward(m, q, qd, qdd, base_acc, with_forces)
+        bs = _cpp.forward(m, q, qd, qdd, base_acc, False)[0]
+        with torch.no_grad():
+            return bs, dyn.body_forces(m, bs, f_ext)
     with torch.no_grad():
         bs = body_states(m, q, qd, qdd, base_acc)
-        return bs, (dyn.body_forces(m, bs) if with_forces else None)
+        return bs, (dyn.body_forces(m, bs, f_ext) if with_forces else None)
 
 
 def _cpp_der_ok(*ts) -> bool:
@@ -111,6 +116,11 @@ def dynamics_vjp(m, bs, fr, qd, g_tau, g_F):
     if _cpp_der_ok(qd, bs.v, g_tau, g_F):
         return _cppd.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
     return der.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+
+
+def f_ext_vjp(m, bs, g_tau, g_F):
+    """Cotangent (..., nb, 6) of the external wrenches of (tau, F_ex): minus the force cotangents."""
+    return -der.force_cotangents(m, bs, g_tau, g_F)[0]
 
 
 def fk_vjp(m, bs, qd, gR, gp, gv, ga):
@@ -153,31 +163,36 @@ def link_kinematics(m, q, qd, qdd):
     return link_states(m, body_kinematics(m, q, qd, qdd))
 
 
-def _dynamics(m, q, qd, qdd, base_acc, which="both"):
+def _dynamics(m, q, qd, qdd, base_acc, which="both", f_ext=None):
     """(tau, F_ex), differentiable in the active gradient mode."""
-    if _twin(q, qd, qdd):
+    if _twin(q, qd, qdd, *([] if f_ext is None else [f_ext])):
         bs = body_states(m, q, qd, qdd, base_acc)
-        fj = dyn.body_forces(m, bs).fj
+        fj = dyn.body_forces(m, bs, f_ext).fj
         return dyn.torques_from(m, fj), dyn.external_wrench_from(m, bs, fj)
     from .autograd import DynamicsFn
-    out = DynamicsFn.apply(q, qd, qdd, m, base_acc, which)
+    args = (q, qd, qdd, m, base_acc, which) + (() if f_ext is None else (f_ext,))
+    out = DynamicsFn.apply(*args)
     return out[0], out[1]
 
 
-def rnea(m, q, qd, qdd, base_acc):
-    if not _needs_grad(q, qd, qdd):
+def _grad_inputs(q, qd, qdd, f_ext):
+    return (q, qd, qdd) if f_ext is None else (q, qd, qdd, f_ext)
+
+
+def rnea(m, q, qd, qdd, base_acc, f_ext=None):
+    if not _needs_grad(*_grad_inputs(q, qd, qdd, f_ext)):
         if uses_cpp(q) and hasattr(_cpp, "rnea"):
-            return _cpp.rnea(m, q, qd, qdd, base_acc)
+            return _cpp.rnea(m, q, qd, qdd, base_acc, f_ext)
         with torch.no_grad():
             bs = body_states(m, q, qd, qdd, base_acc)
-            return dyn.torques_from(m, dyn.body_forces(m, bs).fj)
-    return _dynamics(m, q, qd, qdd, base_acc, "tau")[0]
+            return dyn.torques_from(m, dyn.body_forces(m, bs, f_ext).fj)
+    return _dynamics(m, q, qd, qdd, base_acc, "tau", f_ext)[0]
 
 
-def external_wrench(m, q, qd, qdd, base_acc):
-    if not _needs_grad(q, qd, qdd) and uses_cpp(q) and hasattr(_cpp, "external_wrench"):
-        return _cpp.external_wrench(m, q, qd, qdd, base_acc)
-    return _dynamics(m, q, qd, qdd, base_acc, "wrench")[1]
+def external_wrench(m, q, qd, qdd, base_acc, f_ext=None):
+    if not _needs_grad(*_grad_inputs(q, qd, qdd, f_ext)) and uses_cpp(q) and hasattr(_cpp, "external_wrench"):
+        return _cpp.external_wrench(m, q, qd, qdd, base_acc, f_ext)
+    return _dynamics(m, q, qd, qdd, base_acc, "wrench", f_ext)[1]
 
 
 def center_of_mass(m, q, qd, qdd, with_vel, with_acc):

@@ -8,7 +8,7 @@ import torch
 
 from .model import Model
 
-__all__ = ["check_state", "model_for"]
+__all__ = ["check_state", "model_for", "check_f_ext"]
 
 
 def _wrapped(t: torch.Tensor) -> bool:
@@ -102,3 +102,35 @@ def gravity_acc(model: Model, gravity, like: torch.Tensor) -> torch.Tensor:
     if not _wrapped(g) and not _all_finite(g):
         raise ValueError("gravity contains non-finite values")
     return torch.cat((-g, torch.zeros_like(g)), -1).expand(like.shape[:-1] + (6,))
+
+
+def check_f_ext(model: Model, fn: str, f_ext, like: torch.Tensor) -> Optional[torch.Tensor]:
+    """Validate external wrenches ``f_ext`` against ``model`` and the state ``like`` (q or qd).
+
+    ``f_ext`` is (..., nb, 6): one wrench per body (``model.nb`` bodies, fixed-joint-merged links in body
+    order), in the body frame, ``[force; moment]`` about the body origin. ``(nb, 6)`` (or any shape that
+    broadcasts to the batch) is shared by the batch. Returns None (no wrenches) or the tensor expanded to
+    ``like.shape[:-1] + (nb, 6)``.
+    """
+    if f_ext is None:
+        return None
+    f = _as_tensor("f_ext", f_ext, like, model.dtype)
+    if f.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{fn}: f_ext must be float32 or float64, got {f.dtype}")
+    if f.dtype != like.dtype:
+        raise TypeError(f"{fn}: mixed dtypes: q is {like.dtype} but f_ext is {f.dtype}")
+    if f.device != like.device:
+        raise ValueError(f"{fn}: mixed devices: q is on {like.device} but f_ext is on {f.device}")
+    want = like.shape[:-1] + (model.nb, 6)
+    if f.dim() < 2 or f.shape[-2:] != (model.nb, 6):
+        raise ValueError(f"{fn}: f_ext has shape {tuple(f.shape)}, expected (..., {model.nb}, 6) for model "
+                         f"{model.name!r} (one [force; moment] per body, nb = {model.nb})")
+    if not _wrapped(f) and not _all_finite(f):
+        raise ValueError(f"{fn}: f_ext contains non-finite values (NaN or inf)")
+    if f.shape == want:
+        return f
+    try:
+        return f.expand(want)
+    except RuntimeError as e:
+        raise ValueError(f"{fn}: f_ext of shape {tuple(f.shape)} does not broadcast to the batch shape "
+                         f"{tuple(like.shape[:-1])} of q") from e

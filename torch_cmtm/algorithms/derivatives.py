@@ -40,7 +40,7 @@ from ..so3 import vex
 from .dynamics import Forces, composite_inertias
 from .kinematics import BodyStates, _K_times
 
-__all__ = ["state_sweep_vjp", "fk_vjp", "dynamics_vjp", "dynamics_jacobians",
+__all__ = ["state_sweep_vjp", "fk_vjp", "force_cotangents", "dynamics_vjp", "dynamics_jacobians",
            "state_jacobians", "zmp_matrix"]
 
 
@@ -102,13 +102,13 @@ def fk_vjp(model: Model, bs: BodyStates, qd: torch.Tensor, gR, gp, gv, ga):
     return state_sweep_vjp(model, bs, qd, u_alpha, gv, ga)
 
 
-def dynamics_vjp(model: Model, bs: BodyStates, fr: Forces, qd: torch.Tensor, g_tau: Optional[torch.Tensor],
-                 g_wrench: Optional[torch.Tensor]):
-    """VJP of (tau, F_ex) w.r.t. (dq tangent, qd, qdd): the contraction of Eqs. (32), (38), (41).
+def force_cotangents(model: Model, bs: BodyStates, g_tau: Optional[torch.Tensor],
+                     g_wrench: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Cotangents of the joint forces ``f_b^{p(b)}`` given those of (tau, F_ex): the transpose of the force
+    balance, ``lambda_b = K_b g_tau_b + B_b lambda_p`` (the world's ``lambda = g_wrench``).
 
-    ``lambda_b = K_b g_tau_b + B_b lambda_p`` with the world's ``lambda = g_wrench``; rows
-    ``r_b = lambda_b^T H_b = [0, -lambda^T D_b, lambda^T M_b]``; the ``-[f ^.] K dq`` term of Eq. (32)
-    gives ``K^T cross_force_dual(B lambda_p, f_b^{p(b)})``.
+    Returns ``(lambda, B lambda_p)``, each (..., nb, 6). Since ``f_b`` enters ``f_b^{p(b)}`` with weight one,
+    ``-lambda_b`` is also the cotangent of the external wrench ``fext_b`` of :func:`dynamics.body_forces`.
     """
     batch = bs.v.shape[:-2]
     z6 = bs.v.new_zeros(batch + (6,))
@@ -124,8 +124,18 @@ def dynamics_vjp(model: Model, bs: BodyStates, fr: Forces, qd: torch.Tensor, g_t
             lam[b] = lp + _K_times(model, b, g_tau[..., s:s + n])
         else:
             lam[b] = lp
-    L = torch.stack(lam, -2)
-    Lp = torch.stack(lam_par, -2)
+    return torch.stack(lam, -2), torch.stack(lam_par, -2)
+
+
+def dynamics_vjp(model: Model, bs: BodyStates, fr: Forces, qd: torch.Tensor, g_tau: Optional[torch.Tensor],
+                 g_wrench: Optional[torch.Tensor]):
+    """VJP of (tau, F_ex) w.r.t. (dq tangent, qd, qdd): the contraction of Eqs. (32), (38), (41).
+
+    ``lambda_b = K_b g_tau_b + B_b lambda_p`` with the world's ``lambda = g_wrench``; rows
+    ``r_b = lambda_b^T H_b = [0, -lambda^T D_b, lambda^T M_b]``; the ``-[f ^.] K dq`` term of Eq. (32)
+    gives ``K^T cross_force_dual(B lambda_p, f_b^{p(b)})``.
+    """
+    L, Lp = force_cotangents(model, bs, g_tau, g_wrench)
     M = model.M
     Mv = (M @ bs.v[..., None])[..., 0]
     ML = (M @ L[..., None])[..., 0]

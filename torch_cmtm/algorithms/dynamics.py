@@ -9,7 +9,7 @@
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 
@@ -26,9 +26,16 @@ class Forces(NamedTuple):
     fj: torch.Tensor  # (..., nb, 6) joint constraint force f_b^{p(b)} (Eq. 31), body frame
 
 
-def body_forces(model: Model, bs: BodyStates) -> Forces:
+def body_forces(model: Model, bs: BodyStates, f_ext: Optional[torch.Tensor] = None) -> Forces:
+    """Inertial forces (Eq. 18) and joint forces (Eq. 31) of every body.
+
+    ``f_ext`` (..., nb, 6), optional: external wrenches on the bodies (body frame, ``[force; moment]``
+    about the body origin), subtracted from each body's inertial force: ``f_b = M dv - [v .]^T M v - fext_b``.
+    """
     Mv = (model.M @ bs.v[..., None])[..., 0]
     f = (model.M @ bs.a[..., None])[..., 0] - cross_force_dual(bs.v, Mv)  # Eq. (18)
+    if f_ext is not None:
+        f = f - f_ext
     fjs = list(f.unbind(-2))
     for b in range(model.nb - 1, 0, -1):  # children before parents
         par = model.parent[b]
