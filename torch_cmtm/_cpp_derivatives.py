@@ -197,3 +197,20 @@ def state_jacobians(model: Model, bs, qd: torch.Tensor) -> torch.Tensor:
     batch, ints, reals, F, st = _setup(fn, model, bs, qd)
     J = torch.ops.torch_cmtm.state_jacobians(ints, reals, st["Rr"], st["pr"], st["vp"], st["ap"], st["qd"])
     return J.reshape(batch + (model.nb, 3, 18, model.nv))
+
+
+def has_op(name: str) -> bool:
+    """Whether the extension is loaded (and not forced off) and registers ``torch.ops.torch_cmtm.<name>``
+    (kernels added after the first release, e.g. ``aba``, may be missing from an older build)."""
+    return _cpp.available() and hasattr(torch.ops.torch_cmtm, name)
+
+
+def aba(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base_acc: torch.Tensor,
+        pivot_min: torch.Tensor, f_ext: Optional[torch.Tensor] = None):
+    """Forward dynamics by the articulated-body algorithm (csrc/aba.h), the twin of
+    :func:`torch_cmtm.algorithms.forward_dynamics.aba`: ``(qdd (..., nv), singular (nb,) bool)``."""
+    fn = "torch_cmtm aba"
+    batch, F, (ints, reals, q2, qd2, tau2, ba) = _state_args(fn, model, q, qd, tau, base_acc)
+    fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
+    qdd, singular = torch.ops.torch_cmtm.aba(ints, reals, q2, qd2, tau2, ba, pivot_min.detach().to(q.dtype), fe)
+    return qdd.reshape(batch + (model.nv,)), singular

@@ -18,7 +18,7 @@ from .spatial import A, cmtm
 from .validation import check_f_ext, check_state, gravity_acc
 
 __all__ = ["FKResult", "forward_kinematics", "inverse_dynamics", "joint_forces", "external_wrench", "zmp",
-           "center_of_mass", "mass_matrix", "bias_forces"]
+           "center_of_mass", "mass_matrix", "bias_forces", "forward_dynamics", "contact_wrench"]
 
 
 class FKResult:
@@ -172,3 +172,23 @@ def _vec3(fn: str, name: str, x, like: torch.Tensor) -> torch.Tensor:
     except RuntimeError as e:
         raise ValueError(f"{fn}: {name} of shape {tuple(t.shape)} does not broadcast to the batch shape "
                          f"{tuple(like.shape[:-1])} of q") from e
+
+
+def forward_dynamics(model: Model, q, qd, tau, gravity=None, f_ext=None) -> torch.Tensor:
+    """Joint accelerations ``qdd`` (..., nv) solving ``inverse_dynamics(q, qd, qdd, f_ext) = tau``.
+
+    By the articulated-body algorithm in O(n) (torch reference ``algorithms/forward_dynamics.py`` on any
+    device, its C++ twin on the CPU); every joint type. ``tau`` (..., nv) are the joint forces (a floating
+    base's first 6 its wrench in the base frame, usually zero); ``f_ext`` (..., nb, 6), optional, external
+    wrenches per body, body frame, ``[force; moment]`` about the body origin, as in
+    :func:`inverse_dynamics` (:func:`contact_wrench` builds them). Gradients with respect to ``q``,
+    ``qd``, ``tau`` and ``f_ext`` come from the analytic inverse-dynamics VJP and one ``M^-1`` solve
+    (:class:`torch_cmtm.autograd.ForwardDynamicsFn`).
+
+    Raises ``ValueError`` naming the joints when the mass matrix is singular (a joint that moves no
+    inertia, e.g. a massless leaf body).
+    """
+    fn = "forward_dynamics"
+    m, q, qd, tau = check_state(model, fn, q, qd, tau, need=("q", "qd", "qdd"), names=("q", "qd", "tau"))
+    fe = check_f_ext(m, fn, f_ext, q)
+    return backend.forward_dynamics(m, q, qd, tau, gravity_acc(m, gravity, q), fe)

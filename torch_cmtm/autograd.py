@@ -19,7 +19,7 @@ from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
 from .model import FREE, SPHERICAL, Model
 
-__all__ = ["KinematicsFn", "DynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
+__all__ = ["KinematicsFn", "DynamicsFn", "ForwardDynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
 
 
 def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -168,3 +168,38 @@ class DynamicsFn(torch.autograd.Function):
                 g_fext = impl.f_ext_vjp(m, bs, g_tau, g_F)
         grads = (tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None)
         return grads + ((g_fext,) if ctx.n_inputs > 6 else ())
+
+
+class ForwardDynamicsFn(torch.autograd.Function):
+    """(q, qd, tau[, f_ext]) -> qdd by the articulated-body algorithm; base acceleration ``[-g; 0]``.
+
+    Backward (never autograd through ABA): ``ID(q, qd, FD(q, qd, tau)) = tau`` gives
+    ``d qdd = M^-1 (d tau - d ID)`` (Carpentier & Mansard 2018), so with ``lam = M^-1 g_qdd`` (one O(n)
+    articulated-body solve) ``g_tau = lam`` and ``g_(q, qd, f_ext) = -`` the inverse-dynamics VJP at
+    ``(q, qd, qdd)`` with cotangent ``lam`` (:func:`backend.rnea_vjp`, fused in C++ on the CPU).
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, qd, tau, model, base_acc, f_ext=None):
+        return _forward_impl().aba(model, q, qd, tau, base_acc, f_ext)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        q, qd, tau, model, base_acc = inputs[:5]
+        f_ext = inputs[5] if len(inputs) > 5 else None
+        ctx.model = model
+        ctx.n_inputs = len(inputs)
+        ctx.save_for_backward(q, qd, output, base_acc, f_ext)
+
+    @staticmethod
+    def backward(ctx, g_qdd):
+        _check_no_double_backward(g_qdd)
+        q, qd, qdd, base_acc, f_ext = ctx.saved_tensors
+        m = ctx.model
+        impl = _forward_impl()
+        lam = impl.minv_apply(m, q, g_qdd)
+        out = impl.rnea_vjp(m, q, qd, qdd, base_acc, lam, None, f_ext)
+        grads = (-tangent_to_coordinate_grad(m, q, out[0]), -out[1], lam, None, None)
+        return grads + ((-out[3],) if ctx.n_inputs > 5 else ())

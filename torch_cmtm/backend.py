@@ -205,3 +205,69 @@ def mass_matrix(m, q):
     # dM/dq (rarely needed) is taken by autograd through the CRBA reference
     z = q.new_zeros(q.shape[:-1] + (m.nv,))
     return dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q)))
+
+
+# ---- forward dynamics ---------------------------------------------------------------------------------
+
+def _aba_cpp_ok(*ts) -> bool:
+    return uses_cpp(ts[0]) and _cpp_der_ok(*ts) and _cppd.has_op("aba")
+
+
+def singular_bodies_error(m, fn: str, singular: torch.Tensor) -> None:
+    """Raise the error of a singular mass matrix naming the joints (and their links) whose articulated
+    pivot vanished; nothing when ``singular`` (nb,) is all False (or cannot be inspected)."""
+    if _wrapped(singular) or not bool(singular.any()):
+        return
+    bodies = [int(b) for b in singular.nonzero()[:, 0]]
+    names = []
+    for b in bodies:
+        links = [n for n, lb in zip(m.link_names, m.link_body) if lb == b]
+        jn = m.body_joint_names[b]
+        names.append(f"{jn!r} (moving {', '.join(map(repr, links)) or 'no named link'})")
+    raise ValueError(
+        f"{fn}: the mass matrix of model {m.name!r} is singular: the articulated inertia along "
+        f"{'joint' if len(names) == 1 else 'joints'} {', '.join(names)} is zero (not above the rounding of "
+        "the inertia of the bodies it moves), e.g. massless leaf bodies; forward dynamics is undefined there. "
+        "Give those links mass and inertia, or make the joints fixed.")
+
+
+def aba(m, q, qd, tau, base_acc, f_ext=None, fn="forward_dynamics"):
+    """``qdd`` by the articulated-body algorithm, no autograd graph; raises on a singular mass matrix."""
+    from .algorithms import forward_dynamics as fd
+    if _aba_cpp_ok(q, qd, tau, f_ext):
+        qdd, singular = _cppd.aba(m, q, qd, tau, base_acc, fd.pivot_thresholds(m), f_ext)
+    else:
+        with torch.no_grad():
+            qdd, singular = fd.aba(m, q, qd, tau, base_acc, f_ext)
+    singular_bodies_error(m, fn, singular)
+    return qdd
+
+
+def minv_apply(m, q, x, fn="forward_dynamics"):
+    """``M(q)^-1 x`` (..., nv) in O(n) by the articulated-body algorithm (qd = 0, no gravity, no f_ext)."""
+    z = torch.zeros_like(x)
+    return aba(m, q, z, x, _zero_acc(q), None, fn)
+
+
+def rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext=None):
+    """VJP of (tau, F_ex) at (q, qd, qdd[, f_ext]) w.r.t. (dq tangent, qd, qdd[, f_ext]) from the inputs:
+    the fused C++ kernel when it applies, else one torch forward pass and the reference VJP."""
+    if fused_dynamics_ok(q, qd, qdd, g_tau, g_F, f_ext):
+        return _cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext)
+    bs, fr = forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
+    out = dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+    return out if f_ext is None else tuple(out) + (f_ext_vjp(m, bs, g_tau, g_F),)
+
+
+def forward_dynamics(m, q, qd, tau, base_acc, f_ext=None):
+    """``qdd``, differentiable in the active gradient mode (analytic: ForwardDynamicsFn)."""
+    ins = (q, qd, tau) if f_ext is None else (q, qd, tau, f_ext)
+    if not _needs_grad(*ins):
+        return aba(m, q, qd, tau, base_acc, f_ext)
+    if _twin(*ins):
+        from .algorithms import forward_dynamics as fd
+        qdd, singular = fd.aba(m, q, qd, tau, base_acc, f_ext)
+        singular_bodies_error(m, "forward_dynamics", singular)
+        return qdd
+    from .autograd import ForwardDynamicsFn
+    return ForwardDynamicsFn.apply(q, qd, tau, m, base_acc, *(() if f_ext is None else (f_ext,)))

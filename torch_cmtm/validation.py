@@ -49,34 +49,39 @@ def _as_tensor(name: str, x, like: Optional[torch.Tensor], default_dtype: torch.
 
 
 def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str] = ("q",),
-                check_finite: bool = True) -> Tuple[Model, torch.Tensor, Optional[torch.Tensor], Optional[torch.Tensor]]:
+                check_finite: bool = True, names: Sequence[str] = ("q", "qd", "qdd")
+                ) -> Tuple[Model, torch.Tensor, Optional[torch.Tensor], Optional[torch.Tensor]]:
     """Validate (q, qd, qdd) against ``model``; missing optional ones become zeros.
 
     Returns the model cast to the inputs' dtype/device and the three tensors (same batch shape).
+    ``names`` are the argument names errors use (e.g. ``("q", "qd", "tau")`` for forward dynamics);
+    ``need`` refers to the default names.
     """
     if not isinstance(model, Model):
         raise TypeError(f"{fn}: first argument must be a torch_cmtm.Model, got {type(model).__name__}")
+    label = dict(zip(("q", "qd", "qdd"), names))
     q = _as_tensor("q", q, None, model.dtype)
     vals = {"q": q, "qd": qd, "qdd": qdd}
     for k in ("qd", "qdd"):
         if vals[k] is None:
             if k in need:
-                raise TypeError(f"{fn}: {k} is required")
+                raise TypeError(f"{fn}: {label[k]} is required")
         else:
-            vals[k] = _as_tensor(k, vals[k], q, model.dtype)
+            vals[k] = _as_tensor(label[k], vals[k], q, model.dtype)
     sizes = {"q": model.nq, "qd": model.nv, "qdd": model.nv}
-    for k, x in vals.items():
+    for k0, x in vals.items():
         if x is None:
             continue
+        k = label[k0]
         if x.dtype not in (torch.float32, torch.float64):
             raise TypeError(f"{fn}: {k} must be float32 or float64, got {x.dtype}")
         if x.dtype != q.dtype:
             raise TypeError(f"{fn}: mixed dtypes: q is {q.dtype} but {k} is {x.dtype}")
         if x.device != q.device:
             raise ValueError(f"{fn}: mixed devices: q is on {q.device} but {k} is on {x.device}")
-        if x.dim() == 0 or x.shape[-1] != sizes[k]:
-            raise ValueError(f"{fn}: {k} has shape {tuple(x.shape)}, expected (..., {sizes[k]}) for model "
-                             f"{model.name!r} (n{'q' if k == 'q' else 'v'} = {sizes[k]})")
+        if x.dim() == 0 or x.shape[-1] != sizes[k0]:
+            raise ValueError(f"{fn}: {k} has shape {tuple(x.shape)}, expected (..., {sizes[k0]}) for model "
+                             f"{model.name!r} (n{'q' if k0 == 'q' else 'v'} = {sizes[k0]})")
         if x.shape[:-1] != q.shape[:-1]:
             raise ValueError(f"{fn}: batch shapes differ: q is {tuple(q.shape)}, {k} is {tuple(x.shape)}")
         if check_finite and not _wrapped(x) and not _all_finite(x):

@@ -17,7 +17,7 @@ from ..model import Model
 from ..spatial import cross_force_dual, transform_force
 from .kinematics import BodyStates
 
-__all__ = ["Forces", "body_forces", "external_wrench_from", "zmp_from_wrench", "com_from_states",
+__all__ = ["Forces", "inertial_forces", "body_forces", "external_wrench_from", "zmp_from_wrench", "com_from_states",
            "composite_inertias", "mass_matrix_from", "torques_from"]
 
 
@@ -26,16 +26,20 @@ class Forces(NamedTuple):
     fj: torch.Tensor  # (..., nb, 6) joint constraint force f_b^{p(b)} (Eq. 31), body frame
 
 
+def inertial_forces(model: Model, bs: BodyStates, f_ext: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """``f_b = M_b dv_b - [v_b .]^T M_b v_b - fext_b`` (Eq. 18) of every body, (..., nb, 6), body frames."""
+    Mv = (model.M @ bs.v[..., None])[..., 0]
+    f = (model.M @ bs.a[..., None])[..., 0] - cross_force_dual(bs.v, Mv)  # Eq. (18)
+    return f if f_ext is None else f - f_ext
+
+
 def body_forces(model: Model, bs: BodyStates, f_ext: Optional[torch.Tensor] = None) -> Forces:
     """Inertial forces (Eq. 18) and joint forces (Eq. 31) of every body.
 
     ``f_ext`` (..., nb, 6), optional: external wrenches on the bodies (body frame, ``[force; moment]``
     about the body origin), subtracted from each body's inertial force: ``f_b = M dv - [v .]^T M v - fext_b``.
     """
-    Mv = (model.M @ bs.v[..., None])[..., 0]
-    f = (model.M @ bs.a[..., None])[..., 0] - cross_force_dual(bs.v, Mv)  # Eq. (18)
-    if f_ext is not None:
-        f = f - f_ext
+    f = inertial_forces(model, bs, f_ext)
     fjs = list(f.unbind(-2))
     for b in range(model.nb - 1, 0, -1):  # children before parents
         par = model.parent[b]

@@ -1,0 +1,181 @@
+// Forward dynamics by the articulated-body algorithm, one sample: the C++ twin of
+// torch_cmtm/algorithms/forward_dynamics.py::aba (whose docstring has the three sweeps). Written as
+// function templates on the scalar type T with + - * / and the sm:: helpers only (the pivot test is the
+// one data-dependent select), so that it can be instantiated on SIMD packs; every joint type goes through
+// joint_transform, K_times and KT_times of recursion.h.
+//
+// Per-sample scratch: per body (kAbaBody reals) Rr 9 | pr 3 | v 6 | a 6 (a0, then da) | IA 36 | pA 6;
+// per dof (kAbaDof reals) the row of Y = D^-1 U^T (6) and uh = D^-1 u (1).
+#pragma once
+
+#include <cstdint>
+
+#include "recursion.h"
+#include "small_matrix.h"
+
+namespace tcm {
+namespace fd {
+
+constexpr int kAbaBody = 66;
+constexpr int kAbaDof = 7;
+constexpr int kRr = 0, kPr = 9, kV = 12, kA = 18, kIA = 24, kPA = 60;
+
+// O += A(p, R)^-T X A(p, R)^-1 for a symmetric 6x6 X (its upper triangle is read), i.e. B^T X B with
+// B = A^-1: the parent-frame articulated inertia of a child. With Z = diag(R, R) X diag(R, R)^T and
+// P = [p x]: Y11 = Z11, Y12 = Z12 + Z11 P^T, Y22 = Z22 + P Z12 + (P Z12)^T + P Z11 P^T.
+template <typename T>
+inline void add_congruence_sym(const T* R, const T* p, const T* X, T* O) {
+  T A[9], C[9], Bm[9];  // blocks of X: A = X11, C = X22 (symmetrised from the upper triangle), Bm = X12
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      const int lo = i < j ? i : j, hi = i < j ? j : i;
+      A[3 * i + j] = X[6 * lo + hi];
+      C[3 * i + j] = X[6 * (3 + lo) + 3 + hi];
+      Bm[3 * i + j] = X[6 * i + 3 + j];
+    }
+  T RA[9], RC[9], RB[9], Z11[9], Z22[9], Z12[9];
+  sm::mm3(R, A, RA);
+  sm::mm3(R, C, RC);
+  sm::mm3(R, Bm, RB);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {  // (R X) R^T
+      Z11[3 * i + j] = RA[3 * i] * R[3 * j] + RA[3 * i + 1] * R[3 * j + 1] + RA[3 * i + 2] * R[3 * j + 2];
+      Z22[3 * i + j] = RC[3 * i] * R[3 * j] + RC[3 * i + 1] * R[3 * j + 1] + RC[3 * i + 2] * R[3 * j + 2];
+      Z12[3 * i + j] = RB[3 * i] * R[3 * j] + RB[3 * i + 1] * R[3 * j + 1] + RB[3 * i + 2] * R[3 * j + 2];
+    }
+  // G = Z11 P^T: row i of G is (P row_i(Z11))^T... column-wise: G[:, j] = Z11 (P^T)[:, j] = Z11 (-p x e_j)
+  // (P^T)_{kj} = P_{jk}; P = [[0, -p2, p1], [p2, 0, -p0], [-p1, p0, 0]]
+  const T P[9] = {T(0), -p[2], p[1], p[2], T(0), -p[0], -p[1], p[0], T(0)};
+  T G[9], W[9], PG[9];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      G[3 * i + j] = Z11[3 * i] * P[3 * j] + Z11[3 * i + 1] * P[3 * j + 1] + Z11[3 * i + 2] * P[3 * j + 2];
+      W[3 * i + j] = P[3 * i] * Z12[j] + P[3 * i + 1] * Z12[3 + j] + P[3 * i + 2] * Z12[6 + j];
+    }
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      PG[3 * i + j] = P[3 * i] * G[j] + P[3 * i + 1] * G[3 + j] + P[3 * i + 2] * G[6 + j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      const T y11 = Z11[3 * i + j], y12 = Z12[3 * i + j] + G[3 * i + j];
+      const T y22 = Z22[3 * i + j] + W[3 * i + j] + W[3 * j + i] + PG[3 * i + j];
+      O[6 * i + j] += y11;
+      O[6 * i + 3 + j] += y12;
+      O[6 * (3 + j) + i] += y12;  // Y21 = Y12^T
+      O[6 * (3 + i) + 3 + j] += y22;
+    }
+}
+
+// One sample. q (nq), qd, tau (nv), ba (6): the world's acceleration [-g; 0], fext (nb x 6) or null,
+// pivot_min (nv): the smallest accepted pivot per dof (forward_dynamics.pivot_thresholds). Writes qdd (nv)
+// and sets bad[b] = 1 for every body whose pivot is not above its threshold (inverted as zero then).
+template <typename T>
+inline void aba_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* tau, const T* ba, const T* fext,
+                       const T* pivot_min, T* body, T* dof, T* qdd, uint8_t* bad) {
+  const int64_t nb = m.nb;
+  const T zero6[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
+  // sweep 1, root to leaves: twists, accelerations at qdd = 0, bias forces p = M a0 - [v .]^T M v - fext
+  for (int64_t b = 0; b < nb; ++b) {
+    T* sb = body + kAbaBody * b;
+    const int64_t s = m.q_start[b], par = m.parent[b];
+    T vp[6], ap[6];
+    joint_transform(m, b, q + s, sb + kRr, sb + kPr);
+    const T* spar = body + kAbaBody * par;
+    body_motion(m, b, sb + kRr, sb + kPr, par < 0 ? static_cast<const T*>(nullptr) : spar + kV,
+                par < 0 ? ba : spar + kA, qd + s, zero6, vp, ap, sb + kV, sb + kA);
+    body_force(m, b, sb + kV, sb + kA, sb + kPA);
+    if (fext != nullptr)
+      for (int i = 0; i < 6; ++i) sb[kPA + i] -= fext[6 * b + i];
+    const T* M = m.M(b);
+    for (int i = 0; i < 36; ++i) sb[kIA + i] = M[i];
+  }
+  // sweep 2, leaves to root: articulated inertias IA and bias forces pA
+  for (int64_t b = nb - 1; b >= 0; --b) {
+    T* sb = body + kAbaBody * b;
+    T *IA = sb + kIA, *pA = sb + kPA;
+    const int64_t n = m.nqj[b], s = m.q_start[b];
+    if (n) {
+      T U[6][6], D[6][6], X[6][7], L[6][6], dinv[6], d[6];
+      for (int r = 0; r < 6; ++r) {  // U = IA K, row r of U is K^T (row r of IA) (IA symmetric)
+        T k[6];
+        KT_times(m, b, IA + 6 * r, k);
+        for (int64_t j = 0; j < n; ++j) U[j][r] = k[j];
+      }
+      for (int64_t j = 0; j < n; ++j) {
+        T k[6];
+        KT_times(m, b, U[j], k);  // column j of D = K^T U
+        for (int64_t i = 0; i < n; ++i) D[i][j] = k[i];
+      }
+      T kp[6];
+      KT_times(m, b, pA, kp);
+      for (int64_t i = 0; i < n; ++i) {  // right-hand sides [U^T | u], u = tau - K^T pA
+        for (int c = 0; c < 6; ++c) X[i][c] = U[i][c];
+        X[i][6] = tau[s + i] - kp[i];
+      }
+      for (int64_t j = 0; j < n; ++j) {  // D = L diag(d) L^T
+        T dj = D[j][j];
+        for (int64_t k = 0; k < j; ++k) dj -= L[j][k] * L[j][k] * d[k];
+        d[j] = dj;
+        const bool ok = dj > pivot_min[s + j];  // false for NaN
+        bad[b] |= static_cast<uint8_t>(!ok);
+        dinv[j] = ok ? T(1) / dj : T(0);
+        for (int64_t i = j + 1; i < n; ++i) {
+          T l = D[i][j];
+          for (int64_t k = 0; k < j; ++k) l -= L[i][k] * L[j][k] * d[k];
+          L[i][j] = l * dinv[j];
+        }
+      }
+      for (int64_t i = 0; i < n; ++i)  // X = D^-1 [U^T | u]
+        for (int64_t k = 0; k < i; ++k)
+          for (int c = 0; c < 7; ++c) X[i][c] -= L[i][k] * X[k][c];
+      for (int64_t i = 0; i < n; ++i)
+        for (int c = 0; c < 7; ++c) X[i][c] *= dinv[i];
+      for (int64_t i = n - 1; i >= 0; --i)
+        for (int64_t k = i + 1; k < n; ++k)
+          for (int c = 0; c < 7; ++c) X[i][c] -= L[k][i] * X[k][c];
+      for (int64_t i = 0; i < n; ++i) {  // keep Y = D^-1 U^T and uh = D^-1 u for sweep 3
+        T* o = dof + kAbaDof * (s + i);
+        for (int c = 0; c < 7; ++c) o[c] = X[i][c];
+      }
+      for (int r = 0; r < 6; ++r) {  // Ia = IA - U Y, pa = pA + U uh (in place)
+        T acc = T(0);
+        for (int64_t k = 0; k < n; ++k) acc += U[k][r] * X[k][6];
+        pA[r] += acc;
+        for (int c = r; c < 6; ++c) {  // upper triangle: all add_congruence_sym reads
+          T t = T(0);
+          for (int64_t k = 0; k < n; ++k) t += U[k][r] * X[k][c];
+          IA[6 * r + c] -= t;
+        }
+      }
+    }
+    const int64_t par = m.parent[b];
+    if (par >= 0) {
+      T* sp = body + kAbaBody * par;
+      add_congruence_sym(sb + kRr, sb + kPr, IA, sp + kIA);
+      sm::add_transform_force(sb + kRr, sb + kPr, pA, sp + kPA);
+    }
+  }
+  // sweep 3, root to leaves: da' = B da_p, qdd = uh - Y da', da = da' + K qdd
+  for (int64_t b = 0; b < nb; ++b) {
+    T* sb = body + kAbaBody * b;
+    const int64_t par = m.parent[b], n = m.nqj[b], s = m.q_start[b];
+    T dap[6];
+    if (par < 0) sm::zero6(dap);
+    else sm::inv_transform_motion(sb + kRr, sb + kPr, body + kAbaBody * par + kA, dap);
+    if (n) {
+      for (int64_t i = 0; i < n; ++i) {
+        const T* y = dof + kAbaDof * (s + i);
+        qdd[s + i] = y[6] - (y[0] * dap[0] + y[1] * dap[1] + y[2] * dap[2] + y[3] * dap[3] + y[4] * dap[4] +
+                             y[5] * dap[5]);
+      }
+      T kq[6];
+      K_times(m, b, qdd + s, kq);
+      for (int i = 0; i < 6; ++i) sb[kA + i] = dap[i] + kq[i];
+    } else {
+      sm::copy6(dap, sb + kA);
+    }
+  }
+}
+
+}  // namespace fd
+}  // namespace tcm
