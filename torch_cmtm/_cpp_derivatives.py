@@ -214,3 +214,26 @@ def aba(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base
     fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
     qdd, singular = torch.ops.torch_cmtm.aba(ints, reals, q2, qd2, tau2, ba, pivot_min.detach().to(q.dtype), fe)
     return qdd.reshape(batch + (model.nv,)), singular
+
+
+def mass_matrix_solve(model: Model, M: torch.Tensor, B: torch.Tensor, pivot_min: torch.Tensor, alpha: float = 1.0,
+                      with_inverse: bool = False):
+    """``alpha M^-1 B`` for blocks ``B`` (..., c, nv, k) by the sparse LTDL factorisation of ``M`` (..., nv, nv)
+    (csrc/mass_matrix_solve.cpp, the twin of ``forward_dynamics.ltdl``/``ltdl_solve_mass``), and
+    ``M^-1`` itself when ``with_inverse``. Returns ``(X (..., c, nv, k), Minv (..., nv, nv) or None,
+    singular (nv,) bool)``. Views whose per-sample block is contiguous are read without a copy."""
+    nv = model.nv
+    batch = tuple(M.shape[:-2])
+    N = math.prod(batch)
+    ints, reals = flat_model(model, M.dtype)
+
+    def flat(x, inner):
+        x = x.detach().reshape((N,) + inner)
+        ok = all(x.stride(d) == math.prod(x.shape[d + 1:]) or x.shape[d] == 1 for d in range(1, x.dim()))
+        return x if ok else x.contiguous()
+
+    X, Minv, singular = torch.ops.torch_cmtm.mass_matrix_solve(
+        ints, reals, flat(M, (nv, nv)), flat(B, tuple(B.shape[-3:])), pivot_min.detach().to(M.dtype),
+        float(alpha), bool(with_inverse))
+    X = X.reshape(batch + tuple(B.shape[-3:]))
+    return X, (Minv.reshape(batch + (nv, nv)) if with_inverse else None), singular

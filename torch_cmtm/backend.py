@@ -271,3 +271,28 @@ def forward_dynamics(m, q, qd, tau, base_acc, f_ext=None):
         return qdd
     from .autograd import ForwardDynamicsFn
     return ForwardDynamicsFn.apply(q, qd, tau, m, base_acc, *(() if f_ext is None else (f_ext,)))
+
+
+def mass_matrix_solve(m, M, B, alpha=1.0, with_inverse=False, fn="mass_matrix_inverse"):
+    """``(alpha M^-1 B, M^-1 or None)`` for blocks ``B`` (..., c, nv, k), no autograd graph: the sparse
+    LTDL factorisation (C++ on the CPU, the torch reference elsewhere); raises on a singular ``M``."""
+    from .algorithms import forward_dynamics as fd
+    thr = fd.pivot_thresholds(m)
+    if _cpp_der_ok(M, B) and _BACKEND != "torch" and _cppd.has_op("mass_matrix_solve"):
+        X, Minv, singular = _cppd.mass_matrix_solve(m, M, B, thr, alpha, with_inverse)
+    else:
+        with torch.no_grad():
+            fac = fd.ltdl(m, M, thr)
+            c, k = B.shape[-3], B.shape[-1]
+            parts = list(B.unbind(-3)) + ([torch.eye(m.nv, dtype=M.dtype, device=M.device).expand(
+                M.shape[:-2] + (m.nv, m.nv))] if with_inverse else [])
+            rhs = torch.cat(parts, -1) if parts else M.new_zeros(M.shape[:-1] + (0,))
+            sol = fd.ltdl_solve_mass(m, fac, rhs)
+            X = (alpha * sol[..., :c * k]).reshape(sol.shape[:-1] + (c, k)).movedim(-2, -3)
+            Minv = sol[..., c * k:] if with_inverse else None
+            singular = ~torch.stack(fac[2], -1).reshape(-1, m.nv).all(0) if m.nv else M.new_zeros(0, dtype=torch.bool)
+    if not _wrapped(singular) and bool(singular.any()):  # per dof -> per body
+        body_flags = torch.zeros(m.nb, dtype=torch.bool)
+        body_flags[[m.dof_body[i] for i in singular.nonzero()[:, 0].tolist()]] = True
+        singular_bodies_error(m, fn, body_flags)
+    return X, Minv

@@ -12,9 +12,9 @@ from .algorithms.dynamics import zmp_from_wrench, external_wrench_from
 from .autograd import coordinate_jacobian
 from .model import Model
 from .so3 import skew
-from .validation import check_state, gravity_acc
+from .validation import check_f_ext, check_state, gravity_acc
 
-__all__ = ["inverse_dynamics_jacobians", "external_wrench_jacobians", "zmp_jacobians",
+__all__ = ["inverse_dynamics_jacobians", "external_wrench_jacobians", "forward_dynamics_jacobians", "zmp_jacobians",
            "link_state_jacobians", "center_of_mass_jacobians", "link_jacobian"]
 
 
@@ -38,38 +38,70 @@ def _q_block_to_coords(m, q, J):
     return torch.cat(((J[..., 0, :, :] @ C).unsqueeze(-3), J[..., 1:, :, :]), -3)
 
 
-def _dyn_jacobians(model, fn, q, qd, qdd, gravity):
+def _jacobians_at(m, q, qd, qdd, ba, fe):
+    """(dtau, dF) and a thunk giving F_ex at a validated state: fused in C++ when it applies."""
+    with torch.no_grad():
+        if backend.fused_dynamics_ok(q, qd, qdd, fe):
+            dtau, dF = backend._cppd.rnea_jacobians(m, q, qd, qdd, ba, fe)
+            return dtau, dF, lambda: backend.external_wrench(m, q, qd, qdd, ba, fe)
+        bs, fr = backend.forward_states(m, q, qd, qdd, ba, with_forces=True, f_ext=fe)
+        dtau, dF = backend.dynamics_jacobians(m, bs, fr, qd)
+    return dtau, dF, lambda: external_wrench_from(m, bs, fr.fj)
+
+
+def _dyn_jacobians(model, fn, q, qd, qdd, gravity, f_ext=None):
     """(model, q, dtau, dF) and a thunk giving F_ex: fused in C++ when it applies."""
     m, q, qd, qdd = check_state(model, fn, q, qd, qdd)
-    ba = gravity_acc(m, gravity, q)
-    with torch.no_grad():
-        if backend.fused_dynamics_ok(q, qd, qdd):
-            dtau, dF = backend._cppd.rnea_jacobians(m, q, qd, qdd, ba)
-            return m, q, dtau, dF, lambda: backend.external_wrench(m, q, qd, qdd, ba)
-        bs, fr = backend.forward_states(m, q, qd, qdd, ba, with_forces=True)
-        dtau, dF = backend.dynamics_jacobians(m, bs, fr, qd)
-    return m, q, dtau, dF, lambda: external_wrench_from(m, bs, fr.fj)
+    fe = check_f_ext(m, fn, f_ext, q)
+    dtau, dF, wrench = _jacobians_at(m, q, qd, qdd, gravity_acc(m, gravity, q), fe)
+    return m, q, dtau, dF, wrench
 
 
-def inverse_dynamics_jacobians(model: Model, q, qd, qdd, gravity=None, tangent: bool = True):
+def inverse_dynamics_jacobians(model: Model, q, qd, qdd, gravity=None, tangent: bool = True, f_ext=None):
     """``(dtau_dq, dtau_dqd, dtau_dqdd)``, each (..., nv, nv): Eq. (38) ``N^ = K^T N`` with N of Eq. (32).
 
     ``dtau_dqdd`` is the mass matrix. Equal to Pinocchio's ``computeRNEADerivatives`` (dtau_dq, dtau_dv, M).
+    ``f_ext`` (..., nb, 6), optional, body-frame external wrenches as in
+    :func:`torch_cmtm.inverse_dynamics` (held fixed in the body frames: they enter ``dtau_dq`` through
+    the joint forces).
     """
-    m, q, dtau, _, _ = _dyn_jacobians(model, "inverse_dynamics_jacobians", q, qd, qdd, gravity)
+    m, q, dtau, _, _ = _dyn_jacobians(model, "inverse_dynamics_jacobians", q, qd, qdd, gravity, f_ext)
     return _to_coords(m, q, dtau[..., 0, :, :], tangent), dtau[..., 1, :, :], dtau[..., 2, :, :]
 
 
-def external_wrench_jacobians(model: Model, q, qd, qdd, gravity=None, tangent: bool = True):
-    """``(dF_dq, dF_dqd, dF_dqdd)``, each (..., 6, nv): the world's row ``N_(W,i)`` of Eq. (41)."""
-    m, q, _, dF, _ = _dyn_jacobians(model, "external_wrench_jacobians", q, qd, qdd, gravity)
+def external_wrench_jacobians(model: Model, q, qd, qdd, gravity=None, tangent: bool = True, f_ext=None):
+    """``(dF_dq, dF_dqd, dF_dqdd)``, each (..., 6, nv): the world's row ``N_(W,i)`` of Eq. (41)
+    (``f_ext`` as in :func:`inverse_dynamics_jacobians`)."""
+    m, q, _, dF, _ = _dyn_jacobians(model, "external_wrench_jacobians", q, qd, qdd, gravity, f_ext)
     return _to_coords(m, q, dF[..., 0, :, :], tangent), dF[..., 1, :, :], dF[..., 2, :, :]
 
 
-def zmp_jacobians(model: Model, q, qd, qdd, plane_height=0.0, gravity=None, tangent: bool = True):
+def forward_dynamics_jacobians(model: Model, q, qd, tau, gravity=None, f_ext=None, tangent: bool = True):
+    """``(dqdd_dq, dqdd_dqd, dqdd_dtau)``, each (..., nv, nv): Jacobians of :func:`torch_cmtm.forward_dynamics`.
+
+    From ``ID(q, qd, FD(q, qd, tau)) = tau``: ``d qdd = M^-1 (d tau - dID_dq dq - dID_dqd dqd)``
+    (Carpentier & Mansard 2018), with the paper's analytic torque Jacobians (Eq. 38) evaluated at the
+    forward-dynamics solution ``qdd``, and ``dqdd_dtau = M^-1``; the solves use the sparse LTDL
+    factorisation of ``M`` (no fill-in along the tree). Tangent coordinates as in
+    :func:`inverse_dynamics_jacobians` (``tangent=False``: with respect to the coordinates passed).
+    Equal to Pinocchio's ``computeABADerivatives`` (``ddq_dq``, ``ddq_dv``, ``Minv``). ``f_ext``
+    (..., nb, 6), optional, body-frame external wrenches as in :func:`torch_cmtm.forward_dynamics`.
+    """
+    fn = "forward_dynamics_jacobians"
+    m, q, qd, tau = check_state(model, fn, q, qd, tau, need=("q", "qd", "qdd"), names=("q", "qd", "tau"))
+    fe = check_f_ext(m, fn, f_ext, q)
+    ba = gravity_acc(m, gravity, q)
+    with torch.no_grad():
+        qdd = backend.aba(m, q, qd, tau, ba, fe, fn)
+        dtau, _, _ = _jacobians_at(m, q, qd, qdd, ba, fe)
+        X, Minv = backend.mass_matrix_solve(m, dtau[..., 2, :, :], dtau[..., :2, :, :], -1.0, True, fn)
+    return _to_coords(m, q, X[..., 0, :, :], tangent), X[..., 1, :, :], Minv
+
+
+def zmp_jacobians(model: Model, q, qd, qdd, plane_height=0.0, gravity=None, tangent: bool = True, f_ext=None):
     """``(dzmp_dq, dzmp_dqd, dzmp_dqdd)``, each (..., 2, nv): Eq. (41) ``Z N_(W,i)`` with Z of Eq. (42)
-    generalised to the plane ``z = plane_height``."""
-    m, q, _, dF, wrench = _dyn_jacobians(model, "zmp_jacobians", q, qd, qdd, gravity)
+    generalised to the plane ``z = plane_height`` (``f_ext`` as in :func:`inverse_dynamics_jacobians`)."""
+    m, q, _, dF, wrench = _dyn_jacobians(model, "zmp_jacobians", q, qd, qdd, gravity, f_ext)
     F = wrench()
     zmp_from_wrench(F, plane_height)  # raises when f_z ~ 0
     Z = der.zmp_matrix(F, plane_height).unsqueeze(-3)

@@ -30,7 +30,7 @@ from ..spatial import A_inv, inv_transform_motion, transform_force
 from .dynamics import inertial_forces
 from .kinematics import _K_times, body_states
 
-__all__ = ["aba", "pivot_thresholds", "ldl", "ldl_solve", "PIVOT_RTOL"]
+__all__ = ["aba", "pivot_thresholds", "ldl", "ldl_solve", "dof_parents", "ltdl", "ltdl_solve_mass", "PIVOT_RTOL"]
 
 # a pivot must exceed PIVOT_RTOL * eps(dtype) times the scale of its subtree's inertia
 PIVOT_RTOL = 100.0
@@ -143,3 +143,72 @@ def aba(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base
             da[b] = dap
     qdd = torch.cat(parts, -1) if parts else qd.new_zeros(qd.shape)
     return qdd, torch.stack(flags)
+
+
+# ------------------------------------------------------------------------------------------------------
+# solves with the mass matrix: its sparse LTDL factorisation (Featherstone, RBDA 6.5)
+# ------------------------------------------------------------------------------------------------------
+
+def dof_parents(model: Model) -> List[int]:
+    """``lambda(i)`` for every dof: the previous dof of the same joint, else the last dof of the nearest
+    ancestor body that has dofs (-1 at a root). ``M_ij != 0`` only when i and j lie on one such chain."""
+    lam, last = [0] * model.nv, [-1] * model.nb
+    for b in range(model.nb):
+        par, s, n = model.parent[b], model.v_start[b], model.nqj[b]
+        up = -1 if par < 0 else last[par]
+        for i in range(n):
+            lam[s + i] = up if i == 0 else s + i - 1
+        last[b] = s + n - 1 if n else up
+    return lam
+
+
+def ltdl(model: Model, M: torch.Tensor, pivot_min: torch.Tensor):
+    """``M = L^T D L`` (..., nv, nv) without fill-in (L unit lower triangular, ``L_ij != 0`` only for j an
+    ancestor of i): for k from the leaves, ``d_k = H_kk``, and for the ancestors i of k
+    ``a = H_ki / d_k``, ``H_ij -= a H_kj`` (j = i and its ancestors), ``H_ki = a``.
+
+    Returns ``(L, dinv, ok)``: ``L[(i, j)]`` (...,), the inverted pivots (zero where a pivot is not above
+    ``pivot_min``, i.e. where ``ok`` is False).
+    """
+    lam = dof_parents(model)
+    nv = model.nv
+    H = {}
+    for i in range(nv):
+        j = i
+        while j >= 0:
+            H[(i, j)] = M[..., i, j]
+            j = lam[j]
+    dinv, ok = [None] * nv, [None] * nv
+    for k in range(nv - 1, -1, -1):
+        dk = H[(k, k)]
+        ok[k] = dk > pivot_min[k]
+        dinv[k] = torch.where(ok[k], 1 / torch.where(ok[k], dk, torch.ones_like(dk)), torch.zeros_like(dk))
+        i = lam[k]
+        while i >= 0:
+            a = H[(k, i)] * dinv[k]
+            j = i
+            while j >= 0:
+                H[(i, j)] = H[(i, j)] - a * H[(k, j)]
+                j = lam[j]
+            H[(k, i)] = a
+            i = lam[i]
+    return H, dinv, ok
+
+
+def ltdl_solve_mass(model: Model, factors, B: torch.Tensor) -> torch.Tensor:
+    """``M^-1 B`` (..., nv, r) from :func:`ltdl`'s factors: ``L^-T``, ``D^-1``, ``L^-1`` in turn."""
+    L, dinv, _ = factors
+    lam = dof_parents(model)
+    rows = list(B.unbind(-2))
+    for i in range(model.nv - 1, -1, -1):
+        j = lam[i]
+        while j >= 0:
+            rows[j] = rows[j] - L[(i, j)][..., None] * rows[i]
+            j = lam[j]
+    rows = [r * d[..., None] for r, d in zip(rows, dinv)]
+    for i in range(model.nv):
+        j = lam[i]
+        while j >= 0:
+            rows[i] = rows[i] - L[(i, j)][..., None] * rows[j]
+            j = lam[j]
+    return torch.stack(rows, -2) if rows else B

@@ -1,0 +1,180 @@
+// Solves with the joint-space inertia matrix by its sparse LTDL factorisation (Featherstone, RBDA 6.5):
+// the C++ twin of torch_cmtm/algorithms/forward_dynamics.py::ltdl / ltdl_solve.
+//
+// With lambda(i) the parent dof of dof i (the previous dof of the same joint, else the last dof of the
+// nearest ancestor body that has dofs; -1 at a root), M_ij != 0 only when i, j lie on one path to the
+// root, and the factorisation M = L^T D L (L unit lower triangular, L_ij != 0 only for j an ancestor of i)
+// has no fill-in:
+//   for k = n-1 .. 0:  d_k = H_kk;  for i = lambda(k), lambda(lambda(k)), ...:
+//                        a = H_ki / d_k;  H_ij -= a H_kj for j = i, lambda(i), ...;  H_ki = a
+// Solving M X = B: X <- L^-T X (rows i from the leaves: X_j -= L_ij X_i for the ancestors j of i),
+// X_i /= d_i, X <- L^-1 X (rows i from the root: X_i -= L_ij X_j). Rows of X are contiguous, so the row
+// updates vectorise over the right-hand sides.
+//
+// Registered as torch.ops.torch_cmtm.mass_matrix_solve; the wrapper is
+// torch_cmtm/_cpp_derivatives.py::mass_matrix_solve.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
+
+#include <cstring>
+#include <mutex>
+#include <tuple>
+#include <vector>
+
+#include "flat_model.h"
+
+namespace tcm {
+namespace {
+
+// lambda(i) for every dof (see above).
+template <typename T>
+std::vector<int64_t> dof_parents(const FlatModel<T>& m) {
+  std::vector<int64_t> lam(m.nv), last(m.nb, -1);
+  for (int64_t b = 0; b < m.nb; ++b) {
+    const int64_t par = m.parent[b], s = m.q_start[b], n = m.nqj[b];
+    const int64_t up = par < 0 ? -1 : last[par];
+    for (int64_t i = 0; i < n; ++i) lam[s + i] = i == 0 ? up : s + i - 1;
+    last[b] = n ? s + n - 1 : up;
+  }
+  return lam;
+}
+
+// In-place LTDL of one sample's H (nv x nv, row-major, only entries (i, j) with j an ancestor-or-self of
+// i are read and written); dinv receives 1 / d (0 where the pivot is not above pivot_min: flagged in bad).
+template <typename T>
+inline void ltdl_factor(int64_t nv, const int64_t* lam, T* H, const T* pivot_min, T* dinv, uint8_t* bad) {
+  for (int64_t k = nv - 1; k >= 0; --k) {
+    const T dk = H[k * nv + k];
+    const bool ok = dk > pivot_min[k];  // false for NaN
+    bad[k] |= static_cast<uint8_t>(!ok);
+    dinv[k] = ok ? T(1) / dk : T(0);
+    for (int64_t i = lam[k]; i >= 0; i = lam[i]) {
+      const T a = H[k * nv + i] * dinv[k];
+      for (int64_t j = i; j >= 0; j = lam[j]) H[i * nv + j] -= a * H[k * nv + j];
+      H[k * nv + i] = a;
+    }
+  }
+}
+
+// y -= a x over one row (distinct rows never alias: lets the compiler vectorise)
+template <typename T>
+inline void row_axpy(int64_t w, T a, const T* __restrict__ x, T* __restrict__ y) {
+  for (int64_t c = 0; c < w; ++c) y[c] -= a * x[c];
+}
+
+// X (nv x w, row-major) <- alpha M^-1 X from the factors of ltdl_factor.
+template <typename T>
+inline void ltdl_solve(int64_t nv, int64_t w, const int64_t* lam, const T* H, const T* dinv, T alpha, T* X) {
+  for (int64_t i = nv - 1; i >= 0; --i)  // L^-T
+    for (int64_t j = lam[i]; j >= 0; j = lam[j]) row_axpy(w, H[i * nv + j], X + i * w, X + j * w);
+  for (int64_t i = 0; i < nv; ++i) {  // alpha D^-1
+    const T s = alpha * dinv[i];
+    T* xi = X + i * w;
+    for (int64_t c = 0; c < w; ++c) xi[c] *= s;
+  }
+  for (int64_t i = 0; i < nv; ++i)  // L^-1
+    for (int64_t j = lam[i]; j >= 0; j = lam[j]) row_axpy(w, H[i * nv + j], X + j * w, X + i * w);
+}
+
+// One sample: factor M, then X = alpha M^-1 [B_0 | ... | B_{c-1} | (E if with_inverse)] written to the c
+// blocks of Xout (each nv x k) and, with_inverse, M^-1 to Minv.
+template <typename T>
+void solve_kernel(const FlatModel<T>& m, int64_t N, const T* M, int64_t Ms, const T* B, int64_t Bs, int64_t c,
+                  int64_t k, bool with_inverse, const T* pivot_min, T alpha, T* Xout, T* Minv, bool* singular) {
+  const int64_t nv = m.nv, w = c * k + (with_inverse ? nv : 0);
+  const std::vector<int64_t> lam = dof_parents(m);
+  std::mutex mu;
+  at::parallel_for(0, N, 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> H(nv * nv), dinv(nv), X(nv * w);
+    std::vector<uint8_t> bad(nv, 0);
+    for (int64_t n = begin; n < end; ++n) {
+      std::memcpy(H.data(), M + n * Ms, sizeof(T) * nv * nv);
+      ltdl_factor(nv, lam.data(), H.data(), pivot_min, dinv.data(), bad.data());
+      for (int64_t i = 0; i < nv; ++i) {
+        T* xi = X.data() + i * w;
+        for (int64_t blk = 0; blk < c; ++blk) std::memcpy(xi + blk * k, B + n * Bs + (blk * nv + i) * k, sizeof(T) * k);
+        if (with_inverse) {
+          T* e = xi + c * k;
+          for (int64_t j = 0; j < nv; ++j) e[j] = T(0);
+          e[i] = T(1);
+        }
+      }
+      ltdl_solve(nv, w, lam.data(), H.data(), dinv.data(), T(1), X.data());
+      for (int64_t i = 0; i < nv; ++i) {
+        const T* xi = X.data() + i * w;
+        for (int64_t blk = 0; blk < c; ++blk) {
+          T* o = Xout + ((n * c + blk) * nv + i) * k;
+          for (int64_t j = 0; j < k; ++j) o[j] = alpha * xi[blk * k + j];
+        }
+        if (with_inverse) std::memcpy(Minv + (n * nv + i) * nv, xi + c * k, sizeof(T) * nv);
+      }
+    }
+    bool any = false;
+    for (int64_t i = 0; i < nv; ++i) any = any || bad[i];
+    if (any) {
+      std::lock_guard<std::mutex> lock(mu);
+      for (int64_t i = 0; i < nv; ++i) singular[i] = singular[i] || bad[i];
+    }
+  });
+}
+
+// A (N, *inner) tensor whose per-sample block is contiguous (the sample stride may be larger: views such
+// as dtau[:, 2] of rnea_jacobians' output are accepted without a copy). Returns the sample stride.
+int64_t sample_stride(const at::Tensor& x, const char* fn, const char* name, int64_t N,
+                      std::initializer_list<int64_t> inner, const at::Tensor& reals) {
+  std::vector<int64_t> want{N};
+  want.insert(want.end(), inner.begin(), inner.end());
+  TORCH_CHECK(x.device().is_cpu(), fn, ": ", name, " must be a CPU tensor");
+  TORCH_CHECK(x.scalar_type() == reals.scalar_type(), fn, ": ", name, " has dtype ", x.scalar_type(),
+              " but the model is ", reals.scalar_type());
+  TORCH_CHECK(x.sizes().vec() == want, fn, ": ", name, " has shape ", x.sizes(), ", expected ",
+              at::IntArrayRef(want));
+  int64_t expect = 1;
+  for (int64_t d = x.dim() - 1; d >= 1; --d) {
+    TORCH_CHECK(x.size(d) == 1 || x.stride(d) == expect, fn, ": ", name,
+                " must be contiguous within each sample (call .contiguous())");
+    expect *= x.size(d);
+  }
+  return N > 1 ? x.stride(0) : expect;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> mass_matrix_solve(const at::Tensor& ints, const at::Tensor& reals,
+                                                                 const at::Tensor& M, const at::Tensor& B,
+                                                                 const at::Tensor& pivot_min_, double alpha,
+                                                                 bool with_inverse) {
+  const char* fn = "torch_cmtm.mass_matrix_solve";
+  check_flat_model(ints, reals);
+  const int64_t nv = ints.data_ptr<int64_t>()[1];
+  TORCH_CHECK(M.dim() == 3, fn, ": M must be (N, nv, nv), got ", M.sizes());
+  TORCH_CHECK(B.dim() == 4, fn, ": B must be (N, c, nv, k), got ", B.sizes());
+  const int64_t N = M.size(0), c = B.size(1), k = B.size(3);
+  const int64_t Ms = sample_stride(M, fn, "M", N, {nv, nv}, reals);
+  const int64_t Bs = sample_stride(B, fn, "B", N, {c, nv, k}, reals);
+  TORCH_CHECK(pivot_min_.device().is_cpu() && pivot_min_.scalar_type() == reals.scalar_type() &&
+                  pivot_min_.dim() == 1 && pivot_min_.size(0) == nv,
+              fn, ": pivot_min must be a CPU tensor (nv,) of the model's dtype, got ", pivot_min_.sizes());
+  const at::Tensor pivot_min = pivot_min_.contiguous();
+  at::Tensor X = at::empty({N, c, nv, k}, M.options());
+  at::Tensor Minv = with_inverse ? at::empty({N, nv, nv}, M.options()) : at::empty({0}, M.options());
+  at::Tensor singular = at::zeros({nv}, M.options().dtype(at::kBool));
+  AT_DISPATCH_FLOATING_TYPES(M.scalar_type(), "torch_cmtm_mass_matrix_solve", [&] {
+    const auto m = view_model<scalar_t>(ints, reals);
+    solve_kernel<scalar_t>(m, N, M.data_ptr<scalar_t>(), Ms, B.data_ptr<scalar_t>(), Bs, c, k, with_inverse,
+                           pivot_min.data_ptr<scalar_t>(), static_cast<scalar_t>(alpha), X.data_ptr<scalar_t>(),
+                           with_inverse ? Minv.data_ptr<scalar_t>() : nullptr, singular.data_ptr<bool>());
+  });
+  return {X, Minv, singular};
+}
+
+}  // namespace
+}  // namespace tcm
+
+TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
+  m.def("mass_matrix_solve(Tensor ints, Tensor reals, Tensor M, Tensor B, Tensor pivot_min, float alpha, "
+        "bool with_inverse) -> (Tensor, Tensor, Tensor)");
+}
+
+TORCH_LIBRARY_IMPL(torch_cmtm, CPU, m) { m.impl("mass_matrix_solve", &tcm::mass_matrix_solve); }
