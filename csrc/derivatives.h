@@ -113,6 +113,15 @@ inline void subtree_ends(const FlatModel<T>& m, std::vector<int64_t>& end, std::
   for (int64_t b = 0; b < nb; ++b) vend[b] = m.q_start[end[b] - 1] + m.nqj[end[b] - 1];
 }
 
+// rnea_jacobians for one sample (defined in jacobians.cpp): the forward pass (recursion.h forward_sample,
+// with the optional body-frame wrenches fext) and the full Jacobians of tau (out: 3 x nv x nv) and F_ex
+// (wr: 3 x 6 x nv) w.r.t. (dq tangent, qd, qdd); vend from subtree_ends, scratch of
+// rnea_jacobians_scratch(nb, nv) reals.
+inline int64_t rnea_jacobians_scratch(int64_t nb, int64_t nv) { return 72 * nb + 36 * nv + 54 * nb; }
+template <typename T>
+void rnea_jacobians_sample(const FlatModel<T>& m, const int64_t* vend, const T* q, const T* qd, const T* qdd,
+                           const T* ba, const T* fext, T* scratch, T* out, T* wr);
+
 // ---- tensor checks ------------------------------------------------------------------------------------
 
 // A per-body state (N, nb, *inner) of the model's dtype, returned contiguous.

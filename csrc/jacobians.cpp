@@ -354,6 +354,27 @@ at::Tensor state_jacobians(const at::Tensor& ints, const at::Tensor& reals, cons
 }
 
 }  // namespace
+
+// Per-sample entry point of rnea_jacobians for other kernels (aba_derivatives.cpp), declared in
+// derivatives.h: the forward states of one sample into `scratch` (der::rnea_jacobians_scratch reals),
+// then tau's Jacobians (3 x nv x nv) into `out` and F_ex's (3 x 6 x nv) into `wr`.
+namespace der {
+template <typename T>
+void rnea_jacobians_sample(const FlatModel<T>& m, const int64_t* vend, const T* q, const T* qd, const T* qdd,
+                           const T* ba, const T* fext, T* scratch, T* out, T* wr) {
+  const int64_t nb = m.nb, nv = m.nv;
+  T *Mg = scratch, *Dg = Mg + 36 * nb, *Row = Dg + 36 * nb, *Sw = Row + 12 * nv, *Col = Sw + 6 * nv;
+  T *R = Col + 18 * nv, *p = R + 9 * nb, *Rr = p + 3 * nb, *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb,
+    *vp = a + 6 * nb, *ap = vp + 6 * nb, *fj = ap + 6 * nb;
+  forward_sample<T>(m, q, qd, qdd, ba, R, p, Rr, pr, v, a, vp, ap, nullptr, fj, fext);
+  dynamics_jacobians_sample(m, vend, R, p, v, vp, ap, fj, qd, Mg, Dg, Row, Sw, Col, out, wr);
+}
+template void rnea_jacobians_sample<float>(const FlatModel<float>&, const int64_t*, const float*, const float*,
+                                           const float*, const float*, const float*, float*, float*, float*);
+template void rnea_jacobians_sample<double>(const FlatModel<double>&, const int64_t*, const double*,
+                                            const double*, const double*, const double*, const double*, double*,
+                                            double*, double*);
+}  // namespace der
 }  // namespace tcm
 
 TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {

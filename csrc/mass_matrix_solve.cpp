@@ -1,15 +1,5 @@
-// Solves with the joint-space inertia matrix by its sparse LTDL factorisation (Featherstone, RBDA 6.5):
-// the C++ twin of torch_cmtm/algorithms/forward_dynamics.py::ltdl / ltdl_solve.
-//
-// With lambda(i) the parent dof of dof i (the previous dof of the same joint, else the last dof of the
-// nearest ancestor body that has dofs; -1 at a root), M_ij != 0 only when i, j lie on one path to the
-// root, and the factorisation M = L^T D L (L unit lower triangular, L_ij != 0 only for j an ancestor of i)
-// has no fill-in:
-//   for k = n-1 .. 0:  d_k = H_kk;  for i = lambda(k), lambda(lambda(k)), ...:
-//                        a = H_ki / d_k;  H_ij -= a H_kj for j = i, lambda(i), ...;  H_ki = a
-// Solving M X = B: X <- L^-T X (rows i from the leaves: X_j -= L_ij X_i for the ancestors j of i),
-// X_i /= d_i, X <- L^-1 X (rows i from the root: X_i -= L_ij X_j). Rows of X are contiguous, so the row
-// updates vectorise over the right-hand sides.
+// alpha M^-1 B (and M^-1) for a batch of joint-space inertia matrices by their sparse LTDL factorisation
+// (ltdl.h, the twin of torch_cmtm/algorithms/forward_dynamics.py::ltdl_factor / ltdl_solve).
 //
 // Registered as torch.ops.torch_cmtm.mass_matrix_solve; the wrapper is
 // torch_cmtm/_cpp_derivatives.py::mass_matrix_solve.
@@ -25,59 +15,10 @@
 #include <vector>
 
 #include "flat_model.h"
+#include "ltdl.h"
 
 namespace tcm {
 namespace {
-
-// lambda(i) for every dof (see above).
-template <typename T>
-std::vector<int64_t> dof_parents(const FlatModel<T>& m) {
-  std::vector<int64_t> lam(m.nv), last(m.nb, -1);
-  for (int64_t b = 0; b < m.nb; ++b) {
-    const int64_t par = m.parent[b], s = m.q_start[b], n = m.nqj[b];
-    const int64_t up = par < 0 ? -1 : last[par];
-    for (int64_t i = 0; i < n; ++i) lam[s + i] = i == 0 ? up : s + i - 1;
-    last[b] = n ? s + n - 1 : up;
-  }
-  return lam;
-}
-
-// In-place LTDL of one sample's H (nv x nv, row-major, only entries (i, j) with j an ancestor-or-self of
-// i are read and written); dinv receives 1 / d (0 where the pivot is not above pivot_min: flagged in bad).
-template <typename T>
-inline void ltdl_factor(int64_t nv, const int64_t* lam, T* H, const T* pivot_min, T* dinv, uint8_t* bad) {
-  for (int64_t k = nv - 1; k >= 0; --k) {
-    const T dk = H[k * nv + k];
-    const bool ok = dk > pivot_min[k];  // false for NaN
-    bad[k] |= static_cast<uint8_t>(!ok);
-    dinv[k] = ok ? T(1) / dk : T(0);
-    for (int64_t i = lam[k]; i >= 0; i = lam[i]) {
-      const T a = H[k * nv + i] * dinv[k];
-      for (int64_t j = i; j >= 0; j = lam[j]) H[i * nv + j] -= a * H[k * nv + j];
-      H[k * nv + i] = a;
-    }
-  }
-}
-
-// y -= a x over one row (distinct rows never alias: lets the compiler vectorise)
-template <typename T>
-inline void row_axpy(int64_t w, T a, const T* __restrict__ x, T* __restrict__ y) {
-  for (int64_t c = 0; c < w; ++c) y[c] -= a * x[c];
-}
-
-// X (nv x w, row-major) <- alpha M^-1 X from the factors of ltdl_factor.
-template <typename T>
-inline void ltdl_solve(int64_t nv, int64_t w, const int64_t* lam, const T* H, const T* dinv, T alpha, T* X) {
-  for (int64_t i = nv - 1; i >= 0; --i)  // L^-T
-    for (int64_t j = lam[i]; j >= 0; j = lam[j]) row_axpy(w, H[i * nv + j], X + i * w, X + j * w);
-  for (int64_t i = 0; i < nv; ++i) {  // alpha D^-1
-    const T s = alpha * dinv[i];
-    T* xi = X + i * w;
-    for (int64_t c = 0; c < w; ++c) xi[c] *= s;
-  }
-  for (int64_t i = 0; i < nv; ++i)  // L^-1
-    for (int64_t j = lam[i]; j >= 0; j = lam[j]) row_axpy(w, H[i * nv + j], X + j * w, X + i * w);
-}
 
 // One sample: factor M, then X = alpha M^-1 [B_0 | ... | B_{c-1} | (E if with_inverse)] written to the c
 // blocks of Xout (each nv x k) and, with_inverse, M^-1 to Minv.
@@ -85,14 +26,14 @@ template <typename T>
 void solve_kernel(const FlatModel<T>& m, int64_t N, const T* M, int64_t Ms, const T* B, int64_t Bs, int64_t c,
                   int64_t k, bool with_inverse, const T* pivot_min, T alpha, T* Xout, T* Minv, bool* singular) {
   const int64_t nv = m.nv, w = c * k + (with_inverse ? nv : 0);
-  const std::vector<int64_t> lam = dof_parents(m);
+  const std::vector<int64_t> lam = ltdl::dof_parents(m);
   std::mutex mu;
   at::parallel_for(0, N, 1, [&](int64_t begin, int64_t end) {
     std::vector<T> H(nv * nv), dinv(nv), X(nv * w);
     std::vector<uint8_t> bad(nv, 0);
     for (int64_t n = begin; n < end; ++n) {
       std::memcpy(H.data(), M + n * Ms, sizeof(T) * nv * nv);
-      ltdl_factor(nv, lam.data(), H.data(), pivot_min, dinv.data(), bad.data());
+      ltdl::ltdl_factor(nv, lam.data(), H.data(), pivot_min, dinv.data(), bad.data());
       for (int64_t i = 0; i < nv; ++i) {
         T* xi = X.data() + i * w;
         for (int64_t blk = 0; blk < c; ++blk) std::memcpy(xi + blk * k, B + n * Bs + (blk * nv + i) * k, sizeof(T) * k);
@@ -102,7 +43,7 @@ void solve_kernel(const FlatModel<T>& m, int64_t N, const T* M, int64_t Ms, cons
           e[i] = T(1);
         }
       }
-      ltdl_solve(nv, w, lam.data(), H.data(), dinv.data(), T(1), X.data());
+      ltdl::ltdl_solve(nv, w, lam.data(), H.data(), dinv.data(), T(1), X.data());
       for (int64_t i = 0; i < nv; ++i) {
         const T* xi = X.data() + i * w;
         for (int64_t blk = 0; blk < c; ++blk) {

@@ -219,7 +219,7 @@ def aba(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base
 def mass_matrix_solve(model: Model, M: torch.Tensor, B: torch.Tensor, pivot_min: torch.Tensor, alpha: float = 1.0,
                       with_inverse: bool = False):
     """``alpha M^-1 B`` for blocks ``B`` (..., c, nv, k) by the sparse LTDL factorisation of ``M`` (..., nv, nv)
-    (csrc/mass_matrix_solve.cpp, the twin of ``forward_dynamics.ltdl``/``ltdl_solve_mass``), and
+    (csrc/mass_matrix_solve.cpp, the twin of ``forward_dynamics.ltdl_factor``/``ltdl_solve``), and
     ``M^-1`` itself when ``with_inverse``. Returns ``(X (..., c, nv, k), Minv (..., nv, nv) or None,
     singular (nv,) bool)``. Views whose per-sample block is contiguous are read without a copy."""
     nv = model.nv
@@ -237,3 +237,17 @@ def mass_matrix_solve(model: Model, M: torch.Tensor, B: torch.Tensor, pivot_min:
         float(alpha), bool(with_inverse))
     X = X.reshape(batch + tuple(B.shape[-3:]))
     return X, (Minv.reshape(batch + (nv, nv)) if with_inverse else None), singular
+
+
+def aba_jacobians(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base_acc: torch.Tensor,
+                  pivot_min: torch.Tensor, f_ext: Optional[torch.Tensor] = None):
+    """Forward-dynamics Jacobians fused per sample (csrc/aba_derivatives.cpp): ``(J (..., 3, nv, nv),
+    singular (nb,) bool)`` with ``J[..., 0] = dqdd/dq`` (tangent), ``J[..., 1] = dqdd/dqd``,
+    ``J[..., 2] = M^-1``."""
+    fn = "torch_cmtm aba_jacobians"
+    batch, F, (ints, reals, q2, qd2, tau2, ba) = _state_args(fn, model, q, qd, tau, base_acc)
+    fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
+    J, singular = torch.ops.torch_cmtm.aba_jacobians(ints, reals, q2, qd2, tau2, ba, pivot_min.detach().to(q.dtype),
+                                                     fe)
+    nv = model.nv
+    return J.reshape(batch + (3, nv, nv)), singular

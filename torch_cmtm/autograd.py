@@ -202,4 +202,5 @@ class ForwardDynamicsFn(torch.autograd.Function):
         lam = impl.minv_apply(m, q, g_qdd)
         out = impl.rnea_vjp(m, q, qd, qdd, base_acc, lam, None, f_ext)
         grads = (-tangent_to_coordinate_grad(m, q, out[0]), -out[1], lam, None, None)
-        return grads + ((-out[3],) if ctx.n_inputs > 5 else ())
+        g_fext = -out[3] if f_ext is not None else None
+        return grads + ((g_fext,) if ctx.n_inputs > 5 else ())

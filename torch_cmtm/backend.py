@@ -282,12 +282,12 @@ def mass_matrix_solve(m, M, B, alpha=1.0, with_inverse=False, fn="mass_matrix_in
         X, Minv, singular = _cppd.mass_matrix_solve(m, M, B, thr, alpha, with_inverse)
     else:
         with torch.no_grad():
-            fac = fd.ltdl(m, M, thr)
+            fac = fd.ltdl_factor(m, M, thr)
             c, k = B.shape[-3], B.shape[-1]
             parts = list(B.unbind(-3)) + ([torch.eye(m.nv, dtype=M.dtype, device=M.device).expand(
                 M.shape[:-2] + (m.nv, m.nv))] if with_inverse else [])
             rhs = torch.cat(parts, -1) if parts else M.new_zeros(M.shape[:-1] + (0,))
-            sol = fd.ltdl_solve_mass(m, fac, rhs)
+            sol = fd.ltdl_solve(m, fac, rhs)
             X = (alpha * sol[..., :c * k]).reshape(sol.shape[:-1] + (c, k)).movedim(-2, -3)
             Minv = sol[..., c * k:] if with_inverse else None
             singular = ~torch.stack(fac[2], -1).reshape(-1, m.nv).all(0) if m.nv else M.new_zeros(0, dtype=torch.bool)
@@ -296,3 +296,19 @@ def mass_matrix_solve(m, M, B, alpha=1.0, with_inverse=False, fn="mass_matrix_in
         body_flags[[m.dof_body[i] for i in singular.nonzero()[:, 0].tolist()]] = True
         singular_bodies_error(m, fn, body_flags)
     return X, Minv
+
+
+def aba_jacobians(m, q, qd, tau, base_acc, f_ext=None, fn="forward_dynamics_jacobians"):
+    """``J`` (..., 3, nv, nv): ``dqdd/dq`` (tangent), ``dqdd/dqd``, ``M^-1`` at ``qdd = FD(q, qd, tau)``, no
+    graph. C++: one fused kernel per sample; elsewhere: ABA, the torque Jacobians of the torch reference at
+    the solution, and the LTDL solves."""
+    from .algorithms import forward_dynamics as fd
+    if _aba_cpp_ok(q, qd, tau, f_ext) and _cppd.has_op("aba_jacobians"):
+        J, singular = _cppd.aba_jacobians(m, q, qd, tau, base_acc, fd.pivot_thresholds(m), f_ext)
+        singular_bodies_error(m, fn, singular)
+        return J
+    qdd = aba(m, q, qd, tau, base_acc, f_ext, fn)
+    bs, fr = forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
+    dtau = dynamics_jacobians(m, bs, fr, qd)[0]
+    X, Minv = mass_matrix_solve(m, dtau[..., 2, :, :], dtau[..., :2, :, :], -1.0, True, fn)
+    return torch.cat((X, Minv.unsqueeze(-3)), -3)

@@ -38,7 +38,7 @@ def _q_block_to_coords(m, q, J):
     return torch.cat(((J[..., 0, :, :] @ C).unsqueeze(-3), J[..., 1:, :, :]), -3)
 
 
-def _jacobians_at(m, q, qd, qdd, ba, fe):
+def _jacobians_at(m, q, qd, qdd, ba, fe=None):
     """(dtau, dF) and a thunk giving F_ex at a validated state: fused in C++ when it applies."""
     with torch.no_grad():
         if backend.fused_dynamics_ok(q, qd, qdd, fe):
@@ -92,10 +92,8 @@ def forward_dynamics_jacobians(model: Model, q, qd, tau, gravity=None, f_ext=Non
     fe = check_f_ext(m, fn, f_ext, q)
     ba = gravity_acc(m, gravity, q)
     with torch.no_grad():
-        qdd = backend.aba(m, q, qd, tau, ba, fe, fn)
-        dtau, _, _ = _jacobians_at(m, q, qd, qdd, ba, fe)
-        X, Minv = backend.mass_matrix_solve(m, dtau[..., 2, :, :], dtau[..., :2, :, :], -1.0, True, fn)
-    return _to_coords(m, q, X[..., 0, :, :], tangent), X[..., 1, :, :], Minv
+        J = backend.aba_jacobians(m, q, qd, tau, ba, fe, fn)
+    return _to_coords(m, q, J[..., 0, :, :], tangent), J[..., 1, :, :], J[..., 2, :, :]
 
 
 def zmp_jacobians(model: Model, q, qd, qdd, plane_height=0.0, gravity=None, tangent: bool = True, f_ext=None):

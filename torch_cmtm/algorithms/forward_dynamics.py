@@ -30,7 +30,7 @@ from ..spatial import A_inv, inv_transform_motion, transform_force
 from .dynamics import inertial_forces
 from .kinematics import _K_times, body_states
 
-__all__ = ["aba", "pivot_thresholds", "ldl", "ldl_solve", "dof_parents", "ltdl", "ltdl_solve_mass", "PIVOT_RTOL"]
+__all__ = ["aba", "pivot_thresholds", "ldl", "ldl_solve", "dof_parents", "ltdl_factor", "ltdl_solve", "PIVOT_RTOL"]
 
 # a pivot must exceed PIVOT_RTOL * eps(dtype) times the scale of its subtree's inertia
 PIVOT_RTOL = 100.0
@@ -162,7 +162,7 @@ def dof_parents(model: Model) -> List[int]:
     return lam
 
 
-def ltdl(model: Model, M: torch.Tensor, pivot_min: torch.Tensor):
+def ltdl_factor(model: Model, M: torch.Tensor, pivot_min: torch.Tensor):
     """``M = L^T D L`` (..., nv, nv) without fill-in (L unit lower triangular, ``L_ij != 0`` only for j an
     ancestor of i): for k from the leaves, ``d_k = H_kk``, and for the ancestors i of k
     ``a = H_ki / d_k``, ``H_ij -= a H_kj`` (j = i and its ancestors), ``H_ki = a``.
@@ -195,8 +195,8 @@ def ltdl(model: Model, M: torch.Tensor, pivot_min: torch.Tensor):
     return H, dinv, ok
 
 
-def ltdl_solve_mass(model: Model, factors, B: torch.Tensor) -> torch.Tensor:
-    """``M^-1 B`` (..., nv, r) from :func:`ltdl`'s factors: ``L^-T``, ``D^-1``, ``L^-1`` in turn."""
+def ltdl_solve(model: Model, factors, B: torch.Tensor) -> torch.Tensor:
+    """``M^-1 B`` (..., nv, r) from :func:`ltdl_factor`'s factors: ``L^-T``, ``D^-1``, ``L^-1`` in turn."""
     L, dinv, _ = factors
     lam = dof_parents(model)
     rows = list(B.unbind(-2))
