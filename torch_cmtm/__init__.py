@@ -4,7 +4,7 @@ from . import so3, spatial
 from .model import FIXED, FREE, PRISMATIC, REVOLUTE, SPHERICAL, Model, ModelBuilder, ModelError
 from .loaders import MujocoStateMap, load_mjcf, load_urdf
 from .api import (FKResult, bias_forces, center_of_mass, contact_wrench, external_wrench, forward_dynamics,
-                  forward_kinematics, inverse_dynamics, joint_forces, mass_matrix, zmp)
+                  forward_kinematics, inverse_dynamics, joint_forces, mass_matrix, mass_matrix_inverse, zmp)
 from .backend import get_backend, get_gradient_mode, gradient_mode, set_backend, set_gradient_mode
 from .integration import difference, integrate, rk4_step, rollout, semi_implicit_euler_step
 from .jacobians import (center_of_mass_jacobians, external_wrench_jacobians, forward_dynamics_jacobians,

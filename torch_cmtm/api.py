@@ -18,7 +18,8 @@ from .spatial import A, cmtm
 from .validation import check_f_ext, check_state, gravity_acc
 
 __all__ = ["FKResult", "forward_kinematics", "inverse_dynamics", "joint_forces", "external_wrench", "zmp",
-           "center_of_mass", "mass_matrix", "bias_forces", "forward_dynamics", "contact_wrench"]
+           "center_of_mass", "mass_matrix", "mass_matrix_inverse", "bias_forces", "forward_dynamics",
+           "contact_wrench"]
 
 
 class FKResult:
@@ -110,9 +111,26 @@ def center_of_mass(model: Model, q, qd=None, qdd=None):
 
 
 def mass_matrix(model: Model, q) -> torch.Tensor:
-    """Joint-space inertia matrix (..., nv, nv) by the composite rigid body algorithm (= dtau/dqdd)."""
+    """Joint-space inertia matrix (..., nv, nv) by the composite rigid body algorithm (= dtau/dqdd).
+
+    Its gradient with respect to ``q`` is analytic (:class:`torch_cmtm.autograd.MassMatrixFn`: the
+    inverse-dynamics VJP at ``(q, 0, e_j)`` for every column ``j``, O(n^2)).
+    """
     m, q, qd, qdd = check_state(model, "mass_matrix", q)
     return backend.mass_matrix(m, q)
+
+
+def mass_matrix_inverse(model: Model, q) -> torch.Tensor:
+    """``M(q)^-1`` (..., nv, nv): the inverse of :func:`mass_matrix` by its sparse LTDL factorisation
+    (Featherstone's ``M = L^T D L``, no fill-in along the tree; C++ on the CPU).
+
+    Differentiable with respect to ``q`` (``d(M^-1) = -M^-1 dM M^-1`` with the analytic mass-matrix
+    VJP). To apply ``M^-1`` to a few vectors ``b`` (..., nv) without forming it, use the O(n)
+    articulated-body solve ``forward_dynamics(model, q, 0 * b, b, gravity=(0, 0, 0))``. Raises
+    ``ValueError`` naming the joints when ``M`` is singular.
+    """
+    m, q, qd, qdd = check_state(model, "mass_matrix_inverse", q)
+    return backend.mass_matrix_inverse(m, q)
 
 
 def bias_forces(model: Model, q, qd, gravity=None) -> torch.Tensor:

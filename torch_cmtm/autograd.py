@@ -19,7 +19,8 @@ from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
 from .model import FREE, SPHERICAL, Model
 
-__all__ = ["KinematicsFn", "DynamicsFn", "ForwardDynamicsFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
+__all__ = ["KinematicsFn", "DynamicsFn", "ForwardDynamicsFn", "MassMatrixFn", "MassMatrixInverseFn",
+           "tangent_to_coordinate_grad", "coordinate_jacobian"]
 
 
 def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -204,3 +205,56 @@ class ForwardDynamicsFn(torch.autograd.Function):
         grads = (-tangent_to_coordinate_grad(m, q, out[0]), -out[1], lam, None, None)
         g_fext = -out[3] if f_ext is not None else None
         return grads + ((g_fext,) if ctx.n_inputs > 5 else ())
+
+
+class MassMatrixFn(torch.autograd.Function):
+    """q -> M(q) (..., nv, nv) by the composite rigid body algorithm, with an analytic backward.
+
+    ``M_ij = tau_i(q, 0, e_j)`` without gravity, so ``d<G, M>/dq = sum_j`` VJP of the inverse dynamics at
+    ``(q, 0, e_j)`` with cotangent ``G[:, j]``: one batched call of the O(n) VJP over the nv unit
+    accelerations (O(n^2) per state, no autograd through CRBA).
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, model):
+        return _forward_impl().mass_matrix_values(model, q)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.model = inputs[1]
+        ctx.save_for_backward(inputs[0])
+
+    @staticmethod
+    def backward(ctx, G):
+        _check_no_double_backward(G)
+        (q,) = ctx.saved_tensors
+        gq = _forward_impl().mass_matrix_vjp(ctx.model, q, G)
+        return tangent_to_coordinate_grad(ctx.model, q, gq), None
+
+
+class MassMatrixInverseFn(torch.autograd.Function):
+    """q -> M(q)^-1 (..., nv, nv) by the sparse LTDL factorisation of M; backward through
+    ``d(M^-1) = -M^-1 dM M^-1`` and the analytic mass-matrix VJP of :class:`MassMatrixFn`."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, model):
+        impl = _forward_impl()
+        M = impl.mass_matrix_values(model, q)
+        return impl.mass_matrix_solve(model, M, M.new_zeros(M.shape[:-2] + (0,) + M.shape[-2:]), 1.0, True)[1]
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.model = inputs[1]
+        ctx.save_for_backward(inputs[0], output)
+
+    @staticmethod
+    def backward(ctx, G):
+        _check_no_double_backward(G)
+        q, Minv = ctx.saved_tensors
+        GM = -(Minv.transpose(-1, -2) @ G @ Minv.transpose(-1, -2))
+        gq = _forward_impl().mass_matrix_vjp(ctx.model, q, GM)
+        return tangent_to_coordinate_grad(ctx.model, q, gq), None

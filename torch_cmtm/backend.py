@@ -199,12 +199,49 @@ def center_of_mass(m, q, qd, qdd, with_vel, with_acc):
     return dyn.com_from_states(m, body_kinematics(m, q, qd, qdd), with_vel, with_acc)
 
 
-def mass_matrix(m, q):
-    if not _needs_grad(q) and uses_cpp(q) and hasattr(_cpp, "mass_matrix"):
+def mass_matrix_values(m, q):
+    """M(q) without an autograd graph: the C++ CRBA, or the torch reference."""
+    if uses_cpp(q) and hasattr(_cpp, "mass_matrix"):
         return _cpp.mass_matrix(m, q)
-    # dM/dq (rarely needed) is taken by autograd through the CRBA reference
-    z = q.new_zeros(q.shape[:-1] + (m.nv,))
-    return dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q)))
+    with torch.no_grad():
+        z = q.new_zeros(q.shape[:-1] + (m.nv,))
+        return dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q)))
+
+
+def mass_matrix_vjp(m, q, G):
+    """``d<G, M(q)>/dq`` (tangent, (..., nv)): ``M_ij = tau_i(q, 0, e_j)`` (no gravity), so the sum over j of
+    the inverse-dynamics VJPs at ``(q, 0, e_j)`` with cotangents ``G[:, j]``, batched over j."""
+    nv = m.nv
+    if nv == 0:
+        return q.new_zeros(q.shape)
+    batch = torch.broadcast_shapes(q.shape[:-1], G.shape[:-2])
+    qe = q.expand(batch + (q.shape[-1],)).unsqueeze(-2).expand(batch + (nv, q.shape[-1]))
+    eye = torch.eye(nv, dtype=q.dtype, device=q.device).expand(batch + (nv, nv))
+    gq = rnea_vjp(m, qe, torch.zeros_like(eye), eye, _zero_acc(qe), G.expand(batch + (nv, nv)).transpose(-1, -2),
+                  None)[0]
+    return gq.sum(-2)
+
+
+def mass_matrix(m, q):
+    if not _needs_grad(q):
+        return mass_matrix_values(m, q)
+    if _twin(q):  # the autograd twin: autograd through the CRBA reference
+        z = q.new_zeros(q.shape[:-1] + (m.nv,))
+        return dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q)))
+    from .autograd import MassMatrixFn
+    return MassMatrixFn.apply(q, m)
+
+
+def mass_matrix_inverse(m, q):
+    """``M(q)^-1``, differentiable in the active gradient mode."""
+    if _twin(q):
+        z = q.new_zeros(q.shape[:-1] + (m.nv,))
+        return torch.linalg.inv(dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q))))
+    from .autograd import MassMatrixInverseFn
+    if not _needs_grad(q):
+        with torch.no_grad():
+            return MassMatrixInverseFn.forward(q, m)
+    return MassMatrixInverseFn.apply(q, m)
 
 
 # ---- forward dynamics ---------------------------------------------------------------------------------
