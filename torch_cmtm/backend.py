@@ -257,15 +257,16 @@ def singular_bodies_error(m, fn: str, singular: torch.Tensor) -> None:
         return
     bodies = [int(b) for b in singular.nonzero()[:, 0]]
     names = []
-    for b in bodies:
-        links = [n for n, lb in zip(m.link_names, m.link_body) if lb == b]
-        jn = m.body_joint_names[b]
-        names.append(f"{jn!r} (moving {', '.join(map(repr, links)) or 'no named link'})")
+    for b in bodies:  # the joint and the named links it moves (its subtree)
+        links = [n for n, lb in zip(m.link_names, m.link_body) if b in m.ancestors[lb]]
+        more = f", ... ({len(links)} links)" if len(links) > 4 else ""
+        names.append(f"{m.body_joint_names[b]!r} (moving {', '.join(map(repr, links[:4])) or 'no named link'}{more})")
     raise ValueError(
         f"{fn}: the mass matrix of model {m.name!r} is singular: the articulated inertia along "
         f"{'joint' if len(names) == 1 else 'joints'} {', '.join(names)} is zero (not above the rounding of "
-        "the inertia of the bodies it moves), e.g. massless leaf bodies; forward dynamics is undefined there. "
-        "Give those links mass and inertia, or make the joints fixed.")
+        "the inertia of the bodies it moves): massless leaf bodies, or a joint whose motion another joint "
+        "already provides; forward dynamics is undefined there. Give those links mass and inertia, or make "
+        "the joints fixed.")
 
 
 def aba(m, q, qd, tau, base_acc, f_ext=None, fn="forward_dynamics"):
