@@ -29,17 +29,17 @@ namespace {
 template <typename T>
 void aba_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* tau, const T* ba,
                           int64_t ba_stride, const T* fext, const T* pivot_min, T* J, bool* singular) {
-  const int64_t nb = m.nb, nv = m.nv, nn = nv * nv, w = 3 * nv;
+  const int64_t nb = m.nb, nv = m.nv, nn = nv * nv, w = 2 * nv;
   std::vector<int64_t> end, vend;
   der::subtree_ends(m, end, vend);
-  const std::vector<int64_t> lam = ltdl::dof_parents(m);
+  const std::vector<int64_t> lam = ltdl::dof_parents(m), dof_vend = ltdl::dof_subtree_ends(m);
   std::vector<int64_t> dof_body(nv);
   for (int64_t b = 0; b < nb; ++b)
     for (int64_t i = 0; i < m.nqj[b]; ++i) dof_body[m.q_start[b] + i] = b;
   std::mutex mu;
   at::parallel_for(0, N, 1, [&](int64_t begin, int64_t stop) {
     std::vector<T> buf(fd::kAbaBody * nb + fd::kAbaDof * nv + der::rnea_jacobians_scratch(nb, nv) + 3 * nn +
-                       18 * nv + nv * w + 2 * nv);
+                       18 * nv + nv * w + 2 * nv);  // aba | jacobians | dtau | wr | X | dinv | qdd
     T *body = buf.data(), *dof = body + fd::kAbaBody * nb, *js = dof + fd::kAbaDof * nv;
     T *dtau = js + der::rnea_jacobians_scratch(nb, nv), *wr = dtau + 3 * nn, *X = wr + 18 * nv, *dinv = X + nv * w,
       *qdd = dinv + nv;
@@ -51,23 +51,17 @@ void aba_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T*
       der::rnea_jacobians_sample(m, vend.data(), qn, qdn, qdd, ban, fn, js, dtau, wr);
       T* H = dtau + 2 * nn;  // M = dtau / dqdd, factorised in place
       ltdl::ltdl_factor(nv, lam.data(), H, pivot_min, dinv, bad_dof.data());
-      for (int64_t i = 0; i < nv; ++i) {  // right-hand sides [dtau_dq | dtau_dqd | E], row i
-        T* xi = X + i * w;
-        std::memcpy(xi, dtau + i * nv, sizeof(T) * nv);
-        std::memcpy(xi + nv, dtau + nn + i * nv, sizeof(T) * nv);
-        for (int64_t j = 0; j < nv; ++j) xi[2 * nv + j] = T(0);
-        xi[2 * nv + i] = T(1);
+      for (int64_t i = 0; i < nv; ++i) {  // right-hand sides [dtau_dq | dtau_dqd], row i
+        std::memcpy(X + i * w, dtau + i * nv, sizeof(T) * nv);
+        std::memcpy(X + i * w + nv, dtau + nn + i * nv, sizeof(T) * nv);
       }
-      ltdl::ltdl_solve(nv, w, lam.data(), H, dinv, T(1), X);
+      ltdl::ltdl_solve(nv, w, lam.data(), H, dinv, T(-1), X);
       T* Jn = J + 3 * nn * n;
       for (int64_t i = 0; i < nv; ++i) {
-        const T* xi = X + i * w;
-        for (int64_t j = 0; j < nv; ++j) {
-          Jn[i * nv + j] = -xi[j];
-          Jn[nn + i * nv + j] = -xi[nv + j];
-        }
-        std::memcpy(Jn + 2 * nn + i * nv, xi + 2 * nv, sizeof(T) * nv);
+        std::memcpy(Jn + i * nv, X + i * w, sizeof(T) * nv);
+        std::memcpy(Jn + nn + i * nv, X + i * w + nv, sizeof(T) * nv);
       }
+      ltdl::ltdl_inverse(nv, lam.data(), dof_vend.data(), H, dinv, Jn + 2 * nn);
     }
     for (int64_t i = 0; i < nv; ++i) bad_body[dof_body[i]] |= bad_dof[i];
     bool any = false;

@@ -70,5 +70,37 @@ inline void ltdl_solve(int64_t nv, int64_t w, const int64_t* lam, const T* H, co
     for (int64_t j = lam[i]; j >= 0; j = lam[j]) row_axpy(w, H[i * nv + j], X + j * w, X + i * w);
 }
 
+// X (nv x nv, row-major) <- M^-1 from the factors of ltdl_factor. As ltdl_solve with X = E, except that
+// during L^-T row i is nonzero only in the columns of its subtree, [i, vend[i]) (vend: the end of the
+// subtree of the dof's body in dof order), which the first sweep and the scaling exploit.
+template <typename T>
+inline void ltdl_inverse(int64_t nv, const int64_t* lam, const int64_t* vend, const T* H, const T* dinv, T* X) {
+  for (int64_t i = 0; i < nv * nv; ++i) X[i] = T(0);
+  for (int64_t i = 0; i < nv; ++i) X[i * nv + i] = T(1);
+  for (int64_t i = nv - 1; i >= 0; --i)  // L^-T
+    for (int64_t j = lam[i]; j >= 0; j = lam[j])
+      row_axpy(vend[i] - i, H[i * nv + j], X + i * nv + i, X + j * nv + i);
+  for (int64_t i = 0; i < nv; ++i) {  // D^-1
+    T* xi = X + i * nv;
+    for (int64_t c = i; c < vend[i]; ++c) xi[c] *= dinv[i];
+  }
+  for (int64_t i = 0; i < nv; ++i)  // L^-1
+    for (int64_t j = lam[i]; j >= 0; j = lam[j]) row_axpy(nv, H[i * nv + j], X + j * nv, X + i * nv);
+}
+
+// vend of ltdl_inverse: for every dof, the end (exclusive, in dof order) of the subtree of its body.
+template <typename T>
+inline std::vector<int64_t> dof_subtree_ends(const FlatModel<T>& m) {
+  std::vector<int64_t> end(m.nb), out(m.nv);
+  for (int64_t b = 0; b < m.nb; ++b) end[b] = b + 1;
+  for (int64_t b = m.nb - 1; b >= 0; --b)
+    if (m.parent[b] >= 0 && end[b] > end[m.parent[b]]) end[m.parent[b]] = end[b];
+  for (int64_t b = 0; b < m.nb; ++b) {
+    const int64_t e = end[b] - 1, ve = m.q_start[e] + m.nqj[e];
+    for (int64_t i = 0; i < m.nqj[b]; ++i) out[m.q_start[b] + i] = ve;
+  }
+  return out;
+}
+
 }  // namespace ltdl
 }  // namespace tcm

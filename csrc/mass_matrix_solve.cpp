@@ -20,13 +20,13 @@
 namespace tcm {
 namespace {
 
-// One sample: factor M, then X = alpha M^-1 [B_0 | ... | B_{c-1} | (E if with_inverse)] written to the c
-// blocks of Xout (each nv x k) and, with_inverse, M^-1 to Minv.
+// One sample: factor M, then X = alpha M^-1 [B_0 | ... | B_{c-1}] written to the c blocks of Xout (each
+// nv x k) and, with_inverse, M^-1 to Minv.
 template <typename T>
 void solve_kernel(const FlatModel<T>& m, int64_t N, const T* M, int64_t Ms, const T* B, int64_t Bs, int64_t c,
                   int64_t k, bool with_inverse, const T* pivot_min, T alpha, T* Xout, T* Minv, bool* singular) {
-  const int64_t nv = m.nv, w = c * k + (with_inverse ? nv : 0);
-  const std::vector<int64_t> lam = ltdl::dof_parents(m);
+  const int64_t nv = m.nv, w = c * k;
+  const std::vector<int64_t> lam = ltdl::dof_parents(m), vend = ltdl::dof_subtree_ends(m);
   std::mutex mu;
   at::parallel_for(0, N, 1, [&](int64_t begin, int64_t end) {
     std::vector<T> H(nv * nv), dinv(nv), X(nv * w);
@@ -34,24 +34,16 @@ void solve_kernel(const FlatModel<T>& m, int64_t N, const T* M, int64_t Ms, cons
     for (int64_t n = begin; n < end; ++n) {
       std::memcpy(H.data(), M + n * Ms, sizeof(T) * nv * nv);
       ltdl::ltdl_factor(nv, lam.data(), H.data(), pivot_min, dinv.data(), bad.data());
-      for (int64_t i = 0; i < nv; ++i) {
-        T* xi = X.data() + i * w;
-        for (int64_t blk = 0; blk < c; ++blk) std::memcpy(xi + blk * k, B + n * Bs + (blk * nv + i) * k, sizeof(T) * k);
-        if (with_inverse) {
-          T* e = xi + c * k;
-          for (int64_t j = 0; j < nv; ++j) e[j] = T(0);
-          e[i] = T(1);
-        }
+      if (w > 0) {
+        for (int64_t i = 0; i < nv; ++i)
+          for (int64_t blk = 0; blk < c; ++blk)
+            std::memcpy(X.data() + i * w + blk * k, B + n * Bs + (blk * nv + i) * k, sizeof(T) * k);
+        ltdl::ltdl_solve(nv, w, lam.data(), H.data(), dinv.data(), alpha, X.data());
+        for (int64_t i = 0; i < nv; ++i)
+          for (int64_t blk = 0; blk < c; ++blk)
+            std::memcpy(Xout + ((n * c + blk) * nv + i) * k, X.data() + i * w + blk * k, sizeof(T) * k);
       }
-      ltdl::ltdl_solve(nv, w, lam.data(), H.data(), dinv.data(), T(1), X.data());
-      for (int64_t i = 0; i < nv; ++i) {
-        const T* xi = X.data() + i * w;
-        for (int64_t blk = 0; blk < c; ++blk) {
-          T* o = Xout + ((n * c + blk) * nv + i) * k;
-          for (int64_t j = 0; j < k; ++j) o[j] = alpha * xi[blk * k + j];
-        }
-        if (with_inverse) std::memcpy(Minv + (n * nv + i) * nv, xi + c * k, sizeof(T) * nv);
-      }
+      if (with_inverse) ltdl::ltdl_inverse(nv, lam.data(), vend.data(), H.data(), dinv.data(), Minv + n * nv * nv);
     }
     bool any = false;
     for (int64_t i = 0; i < nv; ++i) any = any || bad[i];
