@@ -6,6 +6,11 @@
 //
 // Per-sample scratch: per body (kAbaBody reals) Rr 9 | pr 3 | v 6 | a 6 (a0, then da) | IA 36 | pA 6;
 // per dof (kAbaDof reals) the row of Y = D^-1 U^T (6) and uh = D^-1 u (1).
+//
+// The factorisation of M(q) that sweeps 2-3 leave (kept when the caller passes `fac`, kFactor reals):
+// per body Rr 9 | pr 3, then per dof the row of Y (6), the row of the joint's L (6, entries k < i) and
+// 1 / d (1). aba_solve_sample applies M^-1 with it in O(n): sweeps 2-3 without the inertias, since
+// U D^-1 u = Y^T u (D symmetric) and qdd = D^-1 u - Y da'.
 #pragma once
 
 #include <cstdint>
@@ -19,6 +24,8 @@ namespace fd {
 constexpr int kAbaBody = 66;
 constexpr int kAbaDof = 7;
 constexpr int kRr = 0, kPr = 9, kV = 12, kA = 18, kIA = 24, kPA = 60;
+constexpr int kFacBody = 12, kFacDof = 13;
+inline int64_t factor_size(int64_t nb, int64_t nv) { return kFacBody * nb + kFacDof * nv; }
 
 // O += A(p, R)^-T X A(p, R)^-1 for a symmetric 6x6 X (its upper triangle is read), i.e. B^T X B with
 // B = A^-1: the parent-frame articulated inertia of a child. With Z = diag(R, R) X diag(R, R)^T and
@@ -68,10 +75,11 @@ inline void add_congruence_sym(const T* R, const T* p, const T* X, T* O) {
 
 // One sample. q (nq), qd, tau (nv), ba (6): the world's acceleration [-g; 0], fext (nb x 6) or null,
 // pivot_min (nv): the smallest accepted pivot per dof (forward_dynamics.pivot_thresholds). Writes qdd (nv)
-// and sets bad[b] = 1 for every body whose pivot is not above its threshold (inverted as zero then).
+// and sets bad[b] = 1 for every body whose pivot is not above its threshold (inverted as zero then);
+// fac (factor_size reals) receives the factorisation when not null.
 template <typename T>
 inline void aba_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* tau, const T* ba, const T* fext,
-                       const T* pivot_min, T* body, T* dof, T* qdd, uint8_t* bad) {
+                       const T* pivot_min, T* body, T* dof, T* qdd, uint8_t* bad, T* fac = nullptr) {
   const int64_t nb = m.nb;
   const T zero6[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
   // sweep 1, root to leaves: twists, accelerations at qdd = 0, bias forces p = M a0 - [v .]^T M v - fext
@@ -137,6 +145,14 @@ inline void aba_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* 
         T* o = dof + kAbaDof * (s + i);
         for (int c = 0; c < 7; ++c) o[c] = X[i][c];
       }
+      if (fac != nullptr) {
+        for (int64_t i = 0; i < n; ++i) {
+          T* o = fac + kFacBody * nb + kFacDof * (s + i);
+          for (int c = 0; c < 6; ++c) o[c] = X[i][c];
+          for (int64_t k = 0; k < 6; ++k) o[6 + k] = k < i ? L[i][k] : T(0);
+          o[12] = dinv[i];
+        }
+      }
       for (int r = 0; r < 6; ++r) {  // Ia = IA - U Y, pa = pA + U uh (in place)
         T acc = T(0);
         for (int64_t k = 0; k < n; ++k) acc += U[k][r] * X[k][6];
@@ -162,6 +178,9 @@ inline void aba_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* 
     T dap[6];
     if (par < 0) sm::zero6(dap);
     else sm::inv_transform_motion(sb + kRr, sb + kPr, body + kAbaBody * par + kA, dap);
+    if (fac != nullptr) {
+      for (int i = 0; i < 12; ++i) fac[kFacBody * b + i] = sb[i];  // Rr | pr
+    }
     if (n) {
       for (int64_t i = 0; i < n; ++i) {
         const T* y = dof + kAbaDof * (s + i);
@@ -173,6 +192,57 @@ inline void aba_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* 
       for (int i = 0; i < 6; ++i) sb[kA + i] = dap[i] + kq[i];
     } else {
       sm::copy6(dap, sb + kA);
+    }
+  }
+}
+
+// x (nv) -> M(q)^-1 x from the factorisation `fac` of aba_sample (O(n)); scratch of 12 nb + nv reals.
+template <typename T>
+inline void aba_solve_sample(const FlatModel<T>& m, const T* fac, const T* x, T* scratch, T* out) {
+  const int64_t nb = m.nb;
+  T *pA = scratch, *da = pA + 6 * nb, *uh = da + 6 * nb;
+  for (int64_t i = 0; i < 6 * nb; ++i) pA[i] = T(0);
+  for (int64_t b = nb - 1; b >= 0; --b) {  // sweep 2: bias forces only (u = x - K^T pA, pa = pA + Y^T u)
+    const int64_t n = m.nqj[b], s = m.q_start[b];
+    T* pAb = pA + 6 * b;
+    if (n) {
+      T kp[6], u[6];
+      KT_times(m, b, pAb, kp);
+      for (int64_t i = 0; i < n; ++i) u[i] = x[s + i] - kp[i];
+      T* w = uh + s;  // uh = D^-1 u = L^-T diag(dinv) L^-1 u
+      for (int64_t i = 0; i < n; ++i) {
+        const T* rec = fac + kFacBody * nb + kFacDof * (s + i);
+        T t = u[i];
+        for (int64_t k = 0; k < i; ++k) t -= rec[6 + k] * w[k];
+        w[i] = t;
+      }
+      for (int64_t i = 0; i < n; ++i) w[i] *= fac[kFacBody * nb + kFacDof * (s + i) + 12];
+      for (int64_t i = n - 1; i >= 0; --i)
+        for (int64_t k = i + 1; k < n; ++k) w[i] -= fac[kFacBody * nb + kFacDof * (s + k) + 6 + i] * w[k];
+      for (int64_t i = 0; i < n; ++i) {
+        const T* y = fac + kFacBody * nb + kFacDof * (s + i);
+        for (int c = 0; c < 6; ++c) pAb[c] += y[c] * u[i];
+      }
+    }
+    const int64_t par = m.parent[b];
+    if (par >= 0) sm::add_transform_force(fac + kFacBody * b, fac + kFacBody * b + 9, pAb, pA + 6 * par);
+  }
+  for (int64_t b = 0; b < nb; ++b) {  // sweep 3: qdd = uh - Y da', da = da' + K qdd
+    const int64_t par = m.parent[b], n = m.nqj[b], s = m.q_start[b];
+    T dap[6];
+    if (par < 0) sm::zero6(dap);
+    else sm::inv_transform_motion(fac + kFacBody * b, fac + kFacBody * b + 9, da + 6 * par, dap);
+    if (n) {
+      for (int64_t i = 0; i < n; ++i) {
+        const T* y = fac + kFacBody * nb + kFacDof * (s + i);
+        out[s + i] = uh[s + i] - (y[0] * dap[0] + y[1] * dap[1] + y[2] * dap[2] + y[3] * dap[3] + y[4] * dap[4] +
+                                  y[5] * dap[5]);
+      }
+      T kq[6];
+      K_times(m, b, out + s, kq);
+      for (int i = 0; i < 6; ++i) da[6 * b + i] = dap[i] + kq[i];
+    } else {
+      sm::copy6(dap, da + 6 * b);
     }
   }
 }

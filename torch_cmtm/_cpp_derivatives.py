@@ -199,21 +199,35 @@ def state_jacobians(model: Model, bs, qd: torch.Tensor) -> torch.Tensor:
     return J.reshape(batch + (model.nb, 3, 18, model.nv))
 
 
+_HAS_OP = {}
+
+
 def has_op(name: str) -> bool:
     """Whether the extension is loaded (and not forced off) and registers ``torch.ops.torch_cmtm.<name>``
     (kernels added after the first release, e.g. ``aba``, may be missing from an older build)."""
-    return _cpp.available() and hasattr(torch.ops.torch_cmtm, name)
+    if name not in _HAS_OP:
+        _HAS_OP[name] = _cpp.available() and hasattr(torch.ops.torch_cmtm, name)
+    return _HAS_OP[name]
 
 
 def aba(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base_acc: torch.Tensor,
-        pivot_min: torch.Tensor, f_ext: Optional[torch.Tensor] = None):
+        pivot_min: torch.Tensor, f_ext: Optional[torch.Tensor] = None, save_factors: bool = False):
     """Forward dynamics by the articulated-body algorithm (csrc/aba.h), the twin of
-    :func:`torch_cmtm.algorithms.forward_dynamics.aba`: ``(qdd (..., nv), singular (nb,) bool)``."""
+    :func:`torch_cmtm.algorithms.forward_dynamics.aba`: ``(qdd (..., nv), singular (nb,) bool, factors)``
+    with ``factors`` (N, F) the factorisation of M for :func:`aba_solve` when ``save_factors`` (else None)."""
     fn = "torch_cmtm aba"
     batch, F, (ints, reals, q2, qd2, tau2, ba) = _state_args(fn, model, q, qd, tau, base_acc)
     fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
-    qdd, singular = torch.ops.torch_cmtm.aba(ints, reals, q2, qd2, tau2, ba, pivot_min.detach().to(q.dtype), fe)
-    return qdd.reshape(batch + (model.nv,)), singular
+    qdd, singular, fac = torch.ops.torch_cmtm.aba(ints, reals, q2, qd2, tau2, ba, pivot_min.detach().to(q.dtype), fe,
+                                                  bool(save_factors))
+    return qdd.reshape(batch + (model.nv,)), singular, (fac if save_factors else None)
+
+
+def aba_solve(model: Model, factors: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``M(q)^-1 x`` (..., nv) in O(n) from the ``factors`` :func:`aba` saved at q (csrc/aba.h)."""
+    ints, reals = flat_model(model, x.dtype)
+    out = torch.ops.torch_cmtm.aba_solve(ints, reals, factors, x.detach().reshape(-1, model.nv))
+    return out.reshape(x.shape)
 
 
 def mass_matrix_solve(model: Model, M: torch.Tensor, B: torch.Tensor, pivot_min: torch.Tensor, alpha: float = 1.0,

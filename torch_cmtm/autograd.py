@@ -172,39 +172,43 @@ class DynamicsFn(torch.autograd.Function):
 
 
 class ForwardDynamicsFn(torch.autograd.Function):
-    """(q, qd, tau[, f_ext]) -> qdd by the articulated-body algorithm; base acceleration ``[-g; 0]``.
+    """(q, qd, tau, f_ext or None) -> qdd by the articulated-body algorithm; base acceleration ``[-g; 0]``.
 
     Backward (never autograd through ABA): ``ID(q, qd, FD(q, qd, tau)) = tau`` gives
-    ``d qdd = M^-1 (d tau - d ID)`` (Carpentier & Mansard 2018), so with ``lam = M^-1 g_qdd`` (one O(n)
-    articulated-body solve) ``g_tau = lam`` and ``g_(q, qd, f_ext) = -`` the inverse-dynamics VJP at
-    ``(q, qd, qdd)`` with cotangent ``lam`` (:func:`backend.rnea_vjp`, fused in C++ on the CPU).
+    ``d qdd = M^-1 (d tau - d ID)`` (Carpentier & Mansard 2018), so with ``lam = M^-1 g_qdd`` (O(n): the
+    factorisation of ``M`` the C++ forward leaves, or the articulated-body algorithm itself)
+    ``g_tau = lam`` and ``g_(q, qd, f_ext) = -`` the inverse-dynamics VJP at ``(q, qd, qdd)`` with
+    cotangent ``lam`` (:func:`backend.rnea_vjp`, fused in C++ on the CPU). The second output is that
+    factorisation (empty on the torch path; not differentiable).
     """
 
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(q, qd, tau, model, base_acc, f_ext=None):
-        return _forward_impl().aba(model, q, qd, tau, base_acc, f_ext)
+    def forward(q, qd, tau, model, base_acc, f_ext):
+        qdd, fac = _forward_impl().aba(model, q, qd, tau, base_acc, f_ext, save_factors=True)
+        return qdd, (fac if fac is not None else q.new_empty(0))
 
     @staticmethod
     def setup_context(ctx, inputs, output):
-        q, qd, tau, model, base_acc = inputs[:5]
-        f_ext = inputs[5] if len(inputs) > 5 else None
+        q, qd, tau, model, base_acc, f_ext = inputs
         ctx.model = model
-        ctx.n_inputs = len(inputs)
-        ctx.save_for_backward(q, qd, output, base_acc, f_ext)
+        ctx.set_materialize_grads(False)
+        ctx.mark_non_differentiable(output[1])
+        ctx.save_for_backward(q, qd, output[0], base_acc, f_ext, output[1])
 
     @staticmethod
-    def backward(ctx, g_qdd):
+    def backward(ctx, g_qdd, _unused):
         _check_no_double_backward(g_qdd)
-        q, qd, qdd, base_acc, f_ext = ctx.saved_tensors
+        if g_qdd is None:
+            return None, None, None, None, None, None
+        q, qd, qdd, base_acc, f_ext, fac = ctx.saved_tensors
         m = ctx.model
         impl = _forward_impl()
-        lam = impl.minv_apply(m, q, g_qdd)
+        lam = impl.minv_apply(m, q, g_qdd, factors=fac)
         out = impl.rnea_vjp(m, q, qd, qdd, base_acc, lam, None, f_ext)
-        grads = (-tangent_to_coordinate_grad(m, q, out[0]), -out[1], lam, None, None)
         g_fext = -out[3] if f_ext is not None else None
-        return grads + ((g_fext,) if ctx.n_inputs > 5 else ())
+        return -tangent_to_coordinate_grad(m, q, out[0]), -out[1], lam, None, None, g_fext
 
 
 class MassMatrixFn(torch.autograd.Function):

@@ -269,22 +269,28 @@ def singular_bodies_error(m, fn: str, singular: torch.Tensor) -> None:
         "the joints fixed.")
 
 
-def aba(m, q, qd, tau, base_acc, f_ext=None, fn="forward_dynamics"):
-    """``qdd`` by the articulated-body algorithm, no autograd graph; raises on a singular mass matrix."""
+def aba(m, q, qd, tau, base_acc, f_ext=None, fn="forward_dynamics", save_factors=False):
+    """``qdd`` by the articulated-body algorithm, no autograd graph; raises on a singular mass matrix.
+
+    ``save_factors``: return ``(qdd, factors)``, with the factorisation of ``M(q)`` for :func:`minv_apply`
+    on the C++ path (None on the torch path, where the solve reruns the algorithm)."""
     from .algorithms import forward_dynamics as fd
+    fac = None
     if _aba_cpp_ok(q, qd, tau, f_ext):
-        qdd, singular = _cppd.aba(m, q, qd, tau, base_acc, fd.pivot_thresholds(m), f_ext)
+        qdd, singular, fac = _cppd.aba(m, q, qd, tau, base_acc, fd.pivot_thresholds(m), f_ext, save_factors)
     else:
         with torch.no_grad():
             qdd, singular = fd.aba(m, q, qd, tau, base_acc, f_ext)
     singular_bodies_error(m, fn, singular)
-    return qdd
+    return (qdd, fac) if save_factors else qdd
 
 
-def minv_apply(m, q, x, fn="forward_dynamics"):
-    """``M(q)^-1 x`` (..., nv) in O(n) by the articulated-body algorithm (qd = 0, no gravity, no f_ext)."""
-    z = torch.zeros_like(x)
-    return aba(m, q, z, x, _zero_acc(q), None, fn)
+def minv_apply(m, q, x, fn="forward_dynamics", factors=None):
+    """``M(q)^-1 x`` (..., nv) in O(n): from the ``factors`` a C++ :func:`aba` saved at q when given (and
+    usable here), else by the articulated-body algorithm itself (qd = 0, no gravity, no f_ext)."""
+    if factors is not None and factors.numel() and _cpp_der_ok(q, x) and _cppd.has_op("aba_solve"):
+        return _cppd.aba_solve(m, factors, x)
+    return aba(m, q, torch.zeros_like(x), x, _zero_acc(q), None, fn)
 
 
 def rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext=None):
@@ -308,7 +314,7 @@ def forward_dynamics(m, q, qd, tau, base_acc, f_ext=None):
         singular_bodies_error(m, "forward_dynamics", singular)
         return qdd
     from .autograd import ForwardDynamicsFn
-    return ForwardDynamicsFn.apply(q, qd, tau, m, base_acc, *(() if f_ext is None else (f_ext,)))
+    return ForwardDynamicsFn.apply(q, qd, tau, m, base_acc, f_ext)[0]
 
 
 def mass_matrix_solve(m, M, B, alpha=1.0, with_inverse=False, fn="mass_matrix_inverse"):

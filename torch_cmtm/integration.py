@@ -20,11 +20,10 @@ from typing import Optional, Tuple
 
 import torch
 
-from . import so3
-from .api import forward_dynamics
+from . import backend, so3
 from .model import FREE, PRISMATIC, REVOLUTE, SPHERICAL, Model
 from .spatial import cross_motion
-from .validation import check_state
+from .validation import check_f_ext, check_state, gravity_acc
 
 __all__ = ["integrate", "difference", "semi_implicit_euler_step", "rk4_step", "rollout"]
 
@@ -88,13 +87,47 @@ def _joint_difference(t: int, q0: torch.Tensor, q1: torch.Tensor) -> torch.Tenso
     raise ValueError(f"difference: unsupported joint type {t}")
 
 
+def _joint_groups(model: Model):
+    """Joints grouped by type: ``[(jtype, idx (k, n))]`` with the coordinate indices of the k joints of
+    that type (revolute and prismatic together, as one "vector" group), and the permutation that puts
+    the concatenated groups back in q order. Cached on the model (q and v share the layout: nq_j = nv_j)."""
+    cached = model.__dict__.get("_integration_groups")
+    if cached is not None:
+        return cached
+    groups = {}
+    for j in range(model.nb):
+        n, t = model.nqj[j], model.jtype[j]
+        if n == 0:
+            continue
+        key = REVOLUTE if t in (REVOLUTE, PRISMATIC) else t
+        groups.setdefault(key, []).append(list(range(model.q_start[j], model.q_start[j] + n)))
+    out, order = [], []
+    for t, rows in groups.items():
+        if t == REVOLUTE:  # scalar coordinates: one flat group
+            rows = [[i for r in rows for i in r]]
+        idx = torch.tensor(rows, dtype=torch.long)
+        out.append((t, idx if t != REVOLUTE else idx.reshape(1, -1)))
+        order.extend(idx.reshape(-1).tolist())
+    inv = torch.empty(len(order), dtype=torch.long)
+    inv[torch.tensor(order, dtype=torch.long)] = torch.arange(len(order))
+    model._integration_groups = (out, None if order == sorted(order) else inv)  # None: already in q order
+    return model._integration_groups
+
+
 def _per_joint(model: Model, fn, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``fn(jtype, a_j, b_j)`` joint by joint (q and v have the same layout: ``nq_j = nv_j``), concatenated."""
+    """``fn(jtype, a_g, b_g)`` on each group of joints of one type (``a_g`` (..., k, n): the k joints'
+    coordinates), the results put back in q order."""
     a, b = torch.broadcast_tensors(a, b)
-    parts = [fn(model.jtype[j], a[..., model.q_start[j]:model.q_start[j] + model.nqj[j]],
-                b[..., model.q_start[j]:model.q_start[j] + model.nqj[j]])
-             for j in range(model.nb) if model.nqj[j]]
-    return torch.cat(parts, -1) if parts else a[..., :0]
+    groups, inv = _joint_groups(model)
+    if not groups:
+        return a[..., :0]
+    parts = []
+    for t, idx in groups:
+        idx = idx.to(a.device)
+        ag, bg = a[..., idx], b[..., idx]
+        parts.append(fn(t, ag, bg).reshape(a.shape[:-1] + (-1,)))
+    out = torch.cat(parts, -1) if len(parts) > 1 else parts[0]
+    return out if inv is None else out.index_select(-1, inv.to(a.device))
 
 
 def _dt_tensor(dt, like: torch.Tensor) -> torch.Tensor:
@@ -145,27 +178,61 @@ def _bracket(t: int, u: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     return torch.zeros_like(k)
 
 
+_LIE = (SPHERICAL, FREE, PLANAR)
+
+
 def _dexpinv(model: Model, u: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     """``dexp^-1_{-u}(k) = k + [u, k]/2 + [u, [u, k]]/12`` (truncated; enough for fourth order): the rate of
-    the increment ``u`` whose ``q (+) u`` moves with body velocity ``k``."""
+    the increment ``u`` whose ``q (+) u`` moves with body velocity ``k`` (``k`` itself for vector joints)."""
+    if not any(t in _LIE for t in model.jtype):
+        return k
+
     def one(t, ub, kb):
         c = _bracket(t, ub, kb)
         return kb + 0.5 * c + _bracket(t, ub, c) / 12.0
     return _per_joint(model, one, u, k)
 
 
-def _fd(model, q, v, tau, gravity, f_ext):
-    return forward_dynamics(model, q, v, tau, gravity=gravity, f_ext=f_ext)
+def _step_inputs(model, fn, q, v, tau, gravity, f_ext):
+    """Validated (model, q, v, tau, base acceleration, f_ext) for the steps."""
+    m, q, v, tau = check_state(model, fn, q, v, tau, need=("q", "qd", "qdd"), names=("q", "v", "tau"))
+    return m, q, v, tau, gravity_acc(m, gravity, q), check_f_ext(m, fn, f_ext, q)
+
+
+def _euler(m, q, v, tau, h, ba, fe):
+    a = backend.forward_dynamics(m, q, v, tau, ba, fe)
+    v1 = v + h * a
+    return _per_joint(m, _joint_integrate, q, v1 * h), v1
+
+
+def _rk4(m, q, v, tau, h, ba, fe):
+    fd = lambda qq, vv: backend.forward_dynamics(m, qq, vv, tau, ba, fe)
+    a1 = fd(q, v)
+    k1 = v
+    u2 = 0.5 * h * k1
+    v2 = v + 0.5 * h * a1
+    a2 = fd(_per_joint(m, _joint_integrate, q, u2), v2)
+    k2 = _dexpinv(m, u2, v2)
+    u3 = 0.5 * h * k2
+    v3 = v + 0.5 * h * a2
+    a3 = fd(_per_joint(m, _joint_integrate, q, u3), v3)
+    k3 = _dexpinv(m, u3, v3)
+    u4 = h * k3
+    v4 = v + h * a3
+    a4 = fd(_per_joint(m, _joint_integrate, q, u4), v4)
+    k4 = _dexpinv(m, u4, v4)
+    q1 = _per_joint(m, _joint_integrate, q, (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4))
+    return q1, v + (h / 6) * (a1 + 2 * a2 + 2 * a3 + a4)
 
 
 def semi_implicit_euler_step(model: Model, q, v, tau, dt, gravity=None, f_ext=None) -> Tuple[torch.Tensor, torch.Tensor]:
     """One symplectic (semi-implicit) Euler step: ``v' = v + dt FD(q, v, tau)``, ``q' = q (+) v' dt``.
 
-    Returns ``(q', v')``. ``tau`` (..., nv) and ``f_ext`` (..., nb, 6, optional) are held over the step.
+    Returns ``(q', v')``. ``tau`` (..., nv) and ``f_ext`` (..., nb, 6, optional) are held over the step;
+    ``dt`` a float or a tensor broadcasting against the batch.
     """
-    a = _fd(model, q, v, tau, gravity, f_ext)
-    v1 = v + _dt_tensor(dt, v) * a
-    return integrate(model, q, v1, dt), v1
+    m, q, v, tau, ba, fe = _step_inputs(model, "semi_implicit_euler_step", q, v, tau, gravity, f_ext)
+    return _euler(m, q, v, tau, _dt_tensor(dt, v), ba, fe)
 
 
 def rk4_step(model: Model, q, v, tau, dt, gravity=None, f_ext=None) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -176,28 +243,11 @@ def rk4_step(model: Model, q, v, tau, dt, gravity=None, f_ext=None) -> Tuple[tor
     in the tangent space at ``q``; then ``q' = q (+) dt (k_1 + 2 k_2 + 2 k_3 + k_4) / 6`` and
     ``v' = v + dt (a_1 + 2 a_2 + 2 a_3 + a_4) / 6``. Returns ``(q', v')``.
     """
-    m, q, v, tau = check_state(model, "rk4_step", q, v, tau, need=("q", "qd", "qdd"), names=("q", "v", "tau"))
-    h = _dt_tensor(dt, v)
-    v1 = v
-    a1 = _fd(m, q, v1, tau, gravity, f_ext)
-    k1 = v1
-    u2 = 0.5 * h * k1
-    v2 = v + 0.5 * h * a1
-    a2 = _fd(m, integrate(m, q, u2), v2, tau, gravity, f_ext)
-    k2 = _dexpinv(m, u2, v2)
-    u3 = 0.5 * h * k2
-    v3 = v + 0.5 * h * a2
-    a3 = _fd(m, integrate(m, q, u3), v3, tau, gravity, f_ext)
-    k3 = _dexpinv(m, u3, v3)
-    u4 = h * k3
-    v4 = v + h * a3
-    a4 = _fd(m, integrate(m, q, u4), v4, tau, gravity, f_ext)
-    k4 = _dexpinv(m, u4, v4)
-    q1 = integrate(m, q, (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4))
-    return q1, v + (h / 6) * (a1 + 2 * a2 + 2 * a3 + a4)
+    m, q, v, tau, ba, fe = _step_inputs(model, "rk4_step", q, v, tau, gravity, f_ext)
+    return _rk4(m, q, v, tau, _dt_tensor(dt, v), ba, fe)
 
 
-_STEPS = {"euler": semi_implicit_euler_step, "rk4": rk4_step}
+_STEPS = {"euler": _euler, "rk4": _rk4}
 
 
 def rollout(model: Model, q0, v0, taus, dt, method: str = "rk4", gravity=None, f_ext=None
@@ -212,20 +262,28 @@ def rollout(model: Model, q0, v0, taus, dt, method: str = "rk4", gravity=None, f
     ``q0``, ``v0``, ``taus``, ``f_ext`` and ``dt`` through the analytic forward-dynamics backward (no
     autograd through the articulated-body recursion).
     """
+    fn = "rollout"
     if method not in _STEPS:
         raise ValueError(f"rollout: method must be 'rk4' or 'euler', got {method!r}")
-    m, q, v, _ = check_state(model, "rollout", q0, v0, need=("q", "qd"), names=("q0", "v0", "qdd"))
+    m, q, v, _ = check_state(model, fn, q0, v0, need=("q", "qd"), names=("q0", "v0", "qdd"))
     taus = torch.as_tensor(taus, dtype=q.dtype, device=q.device) if not isinstance(taus, torch.Tensor) else taus
     if taus.dim() < 2 or taus.shape[-1] != m.nv or taus.shape[:-2] != q.shape[:-1]:
         raise ValueError(f"rollout: taus has shape {tuple(taus.shape)}, expected {tuple(q.shape[:-1]) + ('T', m.nv)} "
                          f"(the batch shape of q0, then steps, then nv = {m.nv})")
-    per_step = f_ext is not None and isinstance(f_ext, torch.Tensor) and f_ext.shape[:-2] == taus.shape[:-1] \
-        and f_ext.dim() == taus.dim() + 1
+    T = taus.shape[-2]
+    check_state(m, fn, taus.new_zeros(taus.shape[:-1] + (m.nq,)), None, taus, names=("q", "qd", "taus"))
+    per_step = isinstance(f_ext, torch.Tensor) and f_ext.dim() == taus.dim() + 1 and f_ext.shape[:-2] == taus.shape[:-1]
+    if per_step:
+        fes = check_f_ext(m, fn, f_ext, taus)
+    else:
+        fes = check_f_ext(m, fn, f_ext, q)
+    ba = gravity_acc(m, gravity, q)
+    h = _dt_tensor(dt, v)
     step = _STEPS[method]
     qs, vs = [q], [v]
-    for k in range(taus.shape[-2]):
-        fe = f_ext[..., k, :, :] if per_step else f_ext
-        q, v = step(m, q, v, taus[..., k, :], dt, gravity=gravity, f_ext=fe)
+    for k in range(T):
+        fe = fes[..., k, :, :] if per_step else fes
+        q, v = step(m, q, v, taus[..., k, :], h, ba, fe)
         qs.append(q)
         vs.append(v)
     return torch.stack(qs, -2), torch.stack(vs, -2)
