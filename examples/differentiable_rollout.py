@@ -1,8 +1,9 @@
 """Differentiable simulation: a shooting problem solved by L-BFGS through an RK4 rollout.
 
 The Panda arm (example-robot-data; the fingers held fixed, the hand one rigid body) starts at rest in its
-"ready" pose and must bring the tool point ``panda_hand_tcp`` to a target 0.45 m away within 0.5 s and
-stop there, under its URDF torque limits (87 Nm for joints 1-4, 12 Nm for joints 5-7) and joint limits.
+"ready" pose and must bring the tool point ``panda_hand_tcp`` to a target 0.46 m away and
+stop there within 0.35 s, with at most half of its rated torques (43.5 Nm for joints 1-4, 6 Nm for joints
+5-7; the URDF says 87 and 12 Nm) and inside its joint limits.
 
 - Decision variables: one torque per joint and time step, ``tau = tau_max tanh(u)``, so the torque
   limits hold by construction (the wrist joints saturate on the way);
@@ -12,7 +13,8 @@ stop there, under its URDF torque limits (87 Nm for joints 1-4, 12 Nm for joints
 - cost: squared tool-point error at the end, final joint velocities, a small torque-effort term and a
   penalty on joint-limit violations along the trajectory;
 - the same problem is then solved with central finite-difference gradients (all ``2 P`` perturbed
-  rollouts batched into one rollout, the fastest way to do finite differences here) and timed against it.
+  rollouts batched into one rollout, the fastest way to do finite differences here) and timed against it;
+  the time of finite differences done one rollout at a time is estimated too.
 
 Run::
 
@@ -37,8 +39,9 @@ except ImportError:  # running from a checkout without installing
     import torch_cmtm as tc
 
 Q_READY = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
-TARGET_OFFSET = (0.15, 0.35, -0.25)  # metres, from the tool point in the ready pose (0.45 m away)
+TARGET_OFFSET = (0.15, 0.35, -0.25)  # metres, from the tool point in the ready pose (0.46 m away)
 TOOL = "panda_hand_tcp"
+TORQUE_SCALE = 0.5  # the torque limits: half the rated torques of the URDF (87 and 12 Nm)
 
 
 def erd_path(rel: str) -> str:
@@ -72,7 +75,7 @@ class Problem:
         self.steps, self.dt = steps, horizon / steps
         self.q0 = torch.tensor(Q_READY, dtype=dtype)
         self.v0 = torch.zeros(model.nv, dtype=dtype)
-        self.tau_max = model.effort_limit.to(dtype)
+        self.tau_max = TORQUE_SCALE * model.effort_limit.to(dtype)
         self.lower, self.upper = model.lower.to(dtype), model.upper.to(dtype)
         li = model.link(TOOL)
         self.li = li
@@ -105,7 +108,7 @@ class Problem:
 
     def cost(self, u) -> torch.Tensor:
         t = self.terms(u)
-        return 1e3 * t["position"] + 1.0 * t["velocity"] + 1e-2 * t["effort"] + 1e3 * t["limits"]
+        return 1e3 * t["position"] + 1.0 * t["velocity"] + 1e-3 * t["effort"] + 1e3 * t["limits"]
 
     # ---- gradients -------------------------------------------------------------------------------------
     def grad_analytic(self, u):
@@ -167,16 +170,17 @@ def report(prob: Problem, u) -> Dict[str, float]:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter solve; finite differences timed per gradient")
-    ap.add_argument("--steps", type=int, default=50, help="RK4 steps over the horizon (default 50)")
-    ap.add_argument("--horizon", type=float, default=0.5, help="seconds (default 0.5)")
-    ap.add_argument("--iters", type=int, default=None, help="L-BFGS iterations (default 300, quick 120)")
+    ap.add_argument("--steps", type=int, default=None, help="RK4 steps over the horizon (default 35, quick 14)")
+    ap.add_argument("--horizon", type=float, default=0.35, help="seconds (default 0.35)")
+    ap.add_argument("--iters", type=int, default=400, help="L-BFGS iterations (default 400)")
     ap.add_argument("--out", default=None, help="save the solution (npz: t, q, v, tau)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    iters = args.iters or (120 if args.quick else 300)
-    prob = Problem(panda_arm(), args.steps, args.horizon)
+    iters = args.iters
+    steps = args.steps or (14 if args.quick else 35)
+    prob = Problem(panda_arm(), steps, args.horizon)
     P = prob.u0.numel()
-    print(f"Panda arm (7 dofs), {args.steps} RK4 steps of {prob.dt * 1e3:.0f} ms, {P} torque variables; "
+    print(f"Panda arm (7 dofs), {steps} RK4 steps of {prob.dt * 1e3:.0f} ms, {P} torque variables; "
           f"target {np.round(prob.target.numpy(), 3)} m ({np.linalg.norm(TARGET_OFFSET):.2f} m away)")
 
     # one gradient both ways: agreement and time
@@ -184,14 +188,20 @@ def main(argv=None):
     t = time.perf_counter(); prob.grad_analytic(prob.u0); t_an = time.perf_counter() - t
     t = time.perf_counter(); _, gf = prob.grad_fd(prob.u0); t_fd = time.perf_counter() - t
     gdiff = float((ga - gf).abs().max() / ga.abs().max())
-    print(f"gradient at the initial guess: analytic {t_an * 1e3:.0f} ms, central differences {t_fd * 1e3:.0f} ms "
-          f"({t_fd / t_an:.0f}x slower), relative difference {gdiff:.1e}")
+    t = time.perf_counter()
+    with torch.no_grad():  # one rollout per perturbation (e.g. scipy's approx_fprime): timed on 8, scaled
+        for _ in range(8):
+            prob.cost(prob.u0)
+    t_seq = (time.perf_counter() - t) / 8 * (2 * P + 1)
+    print(f"gradient at the initial guess: analytic {t_an * 1e3:.0f} ms; central differences {t_fd * 1e3:.0f} ms "
+          f"with the {2 * P} perturbed rollouts in one batch ({t_fd / t_an:.1f}x slower), ~{t_seq:.1f} s one "
+          f"rollout at a time ({t_seq / t_an:.0f}x); relative difference {gdiff:.1e}")
 
     print("solving (L-BFGS, strong Wolfe):")
     u, st = solve(prob, prob.grad_analytic, iters, "analytic gradients")
     out = report(prob, u)
-    res = dict(quick=args.quick, grad_seconds_analytic=t_an, grad_seconds_fd=t_fd, grad_rel_diff=gdiff,
-               analytic=st, **out)
+    res = dict(quick=args.quick, grad_seconds_analytic=t_an, grad_seconds_fd=t_fd, grad_seconds_fd_sequential=t_seq,
+               grad_rel_diff=gdiff, analytic=st, **out)
     if args.quick:
         n = 3
         t = time.perf_counter()
@@ -199,8 +209,8 @@ def main(argv=None):
             prob.grad_fd(u)
         per = (time.perf_counter() - t) / n
         res["fd"] = dict(seconds_estimate=per * st["evals"], evals=st["evals"])
-        print(f"  {'finite differences':<28} (not run in --quick: {per:.2f} s per gradient x {st['evals']} "
-              f"evaluations ~ {per * st['evals']:.0f} s)")
+        print(f"  {'finite differences':<28} (not run in --quick: {per:.2f} s per batched gradient x "
+              f"{st['evals']} evaluations ~ {per * st['evals']:.0f} s)")
     else:
         _, st_fd = solve(prob, prob.grad_fd, iters, "finite-difference gradients")
         res["fd"] = st_fd
@@ -212,7 +222,7 @@ def main(argv=None):
     if args.out:
         with torch.no_grad():
             qs, vs = prob.simulate(u)
-        np.savez(args.out, t=np.arange(args.steps + 1) * prob.dt, q=qs.numpy(), v=vs.numpy(),
+        np.savez(args.out, t=np.arange(steps + 1) * prob.dt, q=qs.numpy(), v=vs.numpy(),
                  tau=prob.torques(u).numpy())
     return res
 

@@ -195,6 +195,16 @@ def test_cpp_matches_torch_reference():
             for a, b in zip(out["cpp"][1], out["torch"][1]):
                 assert a.shape == shape + (m.nv, m.nv) and rel(a, b) < 1e-11
             assert rel(out["cpp"][2], out["torch"][2]) < 1e-11
+    # the O(n) M^-1 solve from the factorisation the C++ forward saves (the backward of ForwardDynamicsFn)
+    from torch_cmtm import backend as be
+    m = pair("talos")[0]
+    q, qd, tau, fe = states(m, 5, 33)
+    qdd, fac = be.aba(m, q, qd, tau, tc.validation.gravity_acc(m, None, q), fe, save_factors=True)
+    assert fac is not None and rel(qdd, tc.forward_dynamics(m, q, qd, tau, f_ext=fe)) == 0
+    x = torch.randn(5, m.nv, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    ref = torch.linalg.solve(tc.mass_matrix(m, q), x)
+    assert rel(be.minv_apply(m, q, x, factors=fac), ref) < 1e-11
+    assert rel(be.minv_apply(m, q, x), ref) < 1e-11
     # non-contiguous inputs
     m = pair("panda")[0]
     q, qd, tau, _ = states(m, 8, 32)
