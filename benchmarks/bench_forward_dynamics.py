@@ -9,7 +9,9 @@ random states for every method, side by side in one run (ratios are what matter 
 (d) ``mass_matrix_inverse`` (CRBA + sparse LTDL) vs CRBA + ``torch.cholesky_inverse`` vs a loop of
     ``pinocchio.computeMinverse``.
 
-Run: python benchmarks/bench_forward_dynamics.py [--repeat 3]   (about a minute per repeat)
+Times are the thread's CPU time (``--wall`` for wall-clock time), best of several runs, f and g measured
+alternately. Run: python benchmarks/bench_forward_dynamics.py [--repeat 3] [--wall]   (about a minute per
+repeat)
 """
 from __future__ import annotations
 
@@ -33,14 +35,20 @@ import oracles  # noqa: E402
 B = 512
 
 
+# The clock: CPU time of this (single) thread by default. On a machine shared with other jobs the wall
+# time of a multi-millisecond call includes the time slices the scheduler gives to them; the thread's CPU
+# time does not (caches and memory bandwidth are still shared). --wall uses time.perf_counter instead.
+CLOCK = time.thread_time
+
+
 def paired(f, g, reps=7):
     """Best times of ``f`` and ``g`` measured alternately (f, g, f, g, ...): on a loaded machine both see
     the same load, so their ratio is steadier than that of two separate best-of runs."""
     f(), g()
     tf, tg = [], []
     for _ in range(reps):
-        t = time.perf_counter(); f(); tf.append(time.perf_counter() - t)
-        t = time.perf_counter(); g(); tg.append(time.perf_counter() - t)
+        t = CLOCK(); f(); tf.append(CLOCK() - t)
+        t = CLOCK(); g(); tg.append(CLOCK() - t)
     return min(tf), min(tg)
 
 
@@ -49,16 +57,20 @@ def best(f, reps=5, warm=1):
         f()
     ts = []
     for _ in range(reps):
-        t = time.perf_counter()
+        t = CLOCK()
         f()
-        ts.append(time.perf_counter() - t)
+        ts.append(CLOCK() - t)
     return min(ts)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=1, help="run everything this many times (ranges)")
+    ap.add_argument("--wall", action="store_true", help="wall-clock time instead of the thread's CPU time")
     args = ap.parse_args()
+    global CLOCK
+    if args.wall:
+        CLOCK = time.perf_counter
     torch.set_num_threads(1)
     import pinocchio as pin
 
@@ -74,7 +86,7 @@ def main():
         tp[P] = taun[i]
         pst.append((qp, vp, tp))
     print(f"Talos floating base: nb={m.nb}, nv={m.nv}, float64, batch {B}, threads 1, "
-          f"C++ extension: {backend.uses_cpp(q)}")
+          f"C++ extension: {backend.uses_cpp(q)}; clock: {'wall' if args.wall else 'thread CPU time'}")
 
     def pin_aba():
         for a, v, t in pst:

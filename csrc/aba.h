@@ -18,6 +18,14 @@
 #include "recursion.h"
 #include "small_matrix.h"
 
+// Inline every helper into the per-sample functions (joint_transform, K_times, ...): in a translation
+// unit with both float and double kernels GCC otherwise leaves some out of line, about 10 % slower.
+#if defined(__GNUC__) || defined(__clang__)
+#define TCM_FLATTEN __attribute__((flatten))
+#else
+#define TCM_FLATTEN
+#endif
+
 namespace tcm {
 namespace fd {
 
@@ -45,32 +53,44 @@ inline void add_congruence_sym(const T* R, const T* p, const T* X, T* O) {
   sm::mm3(R, C, RC);
   sm::mm3(R, Bm, RB);
   for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) {  // (R X) R^T
-      Z11[3 * i + j] = RA[3 * i] * R[3 * j] + RA[3 * i + 1] * R[3 * j + 1] + RA[3 * i + 2] * R[3 * j + 2];
-      Z22[3 * i + j] = RC[3 * i] * R[3 * j] + RC[3 * i + 1] * R[3 * j + 1] + RC[3 * i + 2] * R[3 * j + 2];
+    for (int j = 0; j < 3; ++j)  // (R X) R^T; Z11, Z22 symmetric (upper triangle computed)
       Z12[3 * i + j] = RB[3 * i] * R[3 * j] + RB[3 * i + 1] * R[3 * j + 1] + RB[3 * i + 2] * R[3 * j + 2];
+  for (int i = 0; i < 3; ++i)
+    for (int j = i; j < 3; ++j) {
+      Z11[3 * i + j] = Z11[3 * j + i] = RA[3 * i] * R[3 * j] + RA[3 * i + 1] * R[3 * j + 1] + RA[3 * i + 2] * R[3 * j + 2];
+      Z22[3 * i + j] = Z22[3 * j + i] = RC[3 * i] * R[3 * j] + RC[3 * i + 1] * R[3 * j + 1] + RC[3 * i + 2] * R[3 * j + 2];
     }
-  // G = Z11 P^T: row i of G is (P row_i(Z11))^T... column-wise: G[:, j] = Z11 (P^T)[:, j] = Z11 (-p x e_j)
-  // (P^T)_{kj} = P_{jk}; P = [[0, -p2, p1], [p2, 0, -p0], [-p1, p0, 0]]
-  const T P[9] = {T(0), -p[2], p[1], p[2], T(0), -p[0], -p[1], p[0], T(0)};
-  T G[9], W[9], PG[9];
+  // P = [p x] = [[0, -p2, p1], [p2, 0, -p0], [-p1, p0, 0]]: G = Z11 P^T (column j of G is Z11 (p x e_j)^T...),
+  // written out: (Z P^T)_ij = Z_i1 P_j1 + Z_i2 P_j2 + Z_i3 P_j3 with two nonzeros per row of P
+  const T x = p[0], y = p[1], z = p[2];
+  T G[9], W[9];
+  for (int i = 0; i < 3; ++i) {
+    const T* Zi = Z11 + 3 * i;
+    G[3 * i + 0] = -Zi[1] * z + Zi[2] * y;
+    G[3 * i + 1] = Zi[0] * z - Zi[2] * x;
+    G[3 * i + 2] = -Zi[0] * y + Zi[1] * x;
+  }
+  for (int j = 0; j < 3; ++j) {  // W = P Z12
+    W[0 + j] = -z * Z12[3 + j] + y * Z12[6 + j];
+    W[3 + j] = z * Z12[j] - x * Z12[6 + j];
+    W[6 + j] = -y * Z12[j] + x * Z12[3 + j];
+  }
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) {
-      G[3 * i + j] = Z11[3 * i] * P[3 * j] + Z11[3 * i + 1] * P[3 * j + 1] + Z11[3 * i + 2] * P[3 * j + 2];
-      W[3 * i + j] = P[3 * i] * Z12[j] + P[3 * i + 1] * Z12[3 + j] + P[3 * i + 2] * Z12[6 + j];
-    }
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j)
-      PG[3 * i + j] = P[3 * i] * G[j] + P[3 * i + 1] * G[3 + j] + P[3 * i + 2] * G[6 + j];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) {
-      const T y11 = Z11[3 * i + j], y12 = Z12[3 * i + j] + G[3 * i + j];
-      const T y22 = Z22[3 * i + j] + W[3 * i + j] + W[3 * j + i] + PG[3 * i + j];
-      O[6 * i + j] += y11;
+      const T y12 = Z12[3 * i + j] + G[3 * i + j];
+      O[6 * i + j] += Z11[3 * i + j];
       O[6 * i + 3 + j] += y12;
       O[6 * (3 + j) + i] += y12;  // Y21 = Y12^T
-      O[6 * (3 + i) + 3 + j] += y22;
     }
+  for (int j = 0; j < 3; ++j) {  // Y22 = Z22 + W + W^T + P G (P G = P Z11 P^T symmetric)
+    const T pg0 = -z * G[3 + j] + y * G[6 + j], pg1 = z * G[j] - x * G[6 + j], pg2 = -y * G[j] + x * G[3 + j];
+    const T pg[3] = {pg0, pg1, pg2};
+    for (int i = 0; i <= j; ++i) {
+      const T v = Z22[3 * i + j] + W[3 * i + j] + W[3 * j + i] + pg[i];
+      O[6 * (3 + i) + 3 + j] += v;
+      if (i != j) O[6 * (3 + j) + 3 + i] += v;
+    }
+  }
 }
 
 // One sample. q (nq), qd, tau (nv), ba (6): the world's acceleration [-g; 0], fext (nb x 6) or null,
@@ -78,7 +98,7 @@ inline void add_congruence_sym(const T* R, const T* p, const T* X, T* O) {
 // and sets bad[b] = 1 for every body whose pivot is not above its threshold (inverted as zero then);
 // fac (factor_size reals) receives the factorisation when not null.
 template <typename T>
-inline void aba_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* tau, const T* ba, const T* fext,
+TCM_FLATTEN inline void aba_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* tau, const T* ba, const T* fext,
                        const T* pivot_min, T* body, T* dof, T* qdd, uint8_t* bad, T* fac = nullptr) {
   const int64_t nb = m.nb;
   const T zero6[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
@@ -102,7 +122,33 @@ inline void aba_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* 
     T* sb = body + kAbaBody * b;
     T *IA = sb + kIA, *pA = sb + kPA;
     const int64_t n = m.nqj[b], s = m.q_start[b];
-    if (n) {
+    if (n == 1) {  // revolute / prismatic: D, u scalars
+      T U[6], k[6];
+      for (int r = 0; r < 6; ++r) {
+        KT_times(m, b, IA + 6 * r, k);
+        U[r] = k[0];
+      }
+      KT_times(m, b, U, k);
+      const T Dv = k[0];
+      KT_times(m, b, pA, k);
+      const T u = tau[s] - k[0];
+      const bool ok = Dv > pivot_min[s];  // false for NaN
+      bad[b] |= static_cast<uint8_t>(!ok);
+      const T di = ok ? T(1) / Dv : T(0), uh = u * di;
+      T* o = dof + kAbaDof * s;
+      for (int c = 0; c < 6; ++c) o[c] = U[c] * di;  // Y
+      o[6] = uh;
+      if (fac != nullptr) {
+        T* r = fac + kFacBody * nb + kFacDof * s;
+        for (int c = 0; c < 6; ++c) r[c] = o[c];
+        for (int c = 6; c < 12; ++c) r[c] = T(0);
+        r[12] = di;
+      }
+      for (int r = 0; r < 6; ++r) {
+        pA[r] += U[r] * uh;
+        for (int c = r; c < 6; ++c) IA[6 * r + c] -= U[r] * o[c];
+      }
+    } else if (n) {
       T U[6][6], D[6][6], X[6][7], L[6][6], dinv[6], d[6];
       for (int r = 0; r < 6; ++r) {  // U = IA K, row r of U is K^T (row r of IA) (IA symmetric)
         T k[6];
@@ -198,7 +244,7 @@ inline void aba_sample(const FlatModel<T>& m, const T* q, const T* qd, const T* 
 
 // x (nv) -> M(q)^-1 x from the factorisation `fac` of aba_sample (O(n)); scratch of 12 nb + nv reals.
 template <typename T>
-inline void aba_solve_sample(const FlatModel<T>& m, const T* fac, const T* x, T* scratch, T* out) {
+TCM_FLATTEN inline void aba_solve_sample(const FlatModel<T>& m, const T* fac, const T* x, T* scratch, T* out) {
   const int64_t nb = m.nb;
   T *pA = scratch, *da = pA + 6 * nb, *uh = da + 6 * nb;
   for (int64_t i = 0; i < 6 * nb; ++i) pA[i] = T(0);

@@ -29,7 +29,7 @@ namespace {
 template <typename T>
 void aba_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* tau, const T* ba,
                           int64_t ba_stride, const T* fext, const T* pivot_min, T* J, bool* singular) {
-  const int64_t nb = m.nb, nv = m.nv, nn = nv * nv, w = 2 * nv;
+  const int64_t nb = m.nb, nv = m.nv, nn = nv * nv, w = ltdl::padded(2 * nv), ld = ltdl::padded(nv);
   std::vector<int64_t> end, vend;
   der::subtree_ends(m, end, vend);
   const std::vector<int64_t> lam = ltdl::dof_parents(m), dof_vend = ltdl::dof_subtree_ends(m);
@@ -39,10 +39,10 @@ void aba_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T*
   std::mutex mu;
   at::parallel_for(0, N, 1, [&](int64_t begin, int64_t stop) {
     std::vector<T> buf(fd::kAbaBody * nb + fd::kAbaDof * nv + der::rnea_jacobians_scratch(nb, nv) + 3 * nn +
-                       18 * nv + nv * w + 2 * nv);  // aba | jacobians | dtau | wr | X | dinv | qdd
+                       18 * nv + nv * w + nv * ld + 2 * nv, T(0));  // aba | jacobians | dtau | wr | X | E | dinv | qdd
     T *body = buf.data(), *dof = body + fd::kAbaBody * nb, *js = dof + fd::kAbaDof * nv;
-    T *dtau = js + der::rnea_jacobians_scratch(nb, nv), *wr = dtau + 3 * nn, *X = wr + 18 * nv, *dinv = X + nv * w,
-      *qdd = dinv + nv;
+    T *dtau = js + der::rnea_jacobians_scratch(nb, nv), *wr = dtau + 3 * nn, *X = wr + 18 * nv, *E = X + nv * w,
+      *dinv = E + nv * ld, *qdd = dinv + nv;
     std::vector<uint8_t> bad_body(nb, 0), bad_dof(nv, 0);
     for (int64_t n = begin; n < stop; ++n) {
       const T *qn = q + nv * n, *qdn = qd + nv * n, *ban = ba + ba_stride * n;
@@ -55,13 +55,14 @@ void aba_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T*
         std::memcpy(X + i * w, dtau + i * nv, sizeof(T) * nv);
         std::memcpy(X + i * w + nv, dtau + nn + i * nv, sizeof(T) * nv);
       }
-      ltdl::ltdl_solve(nv, w, lam.data(), H, dinv, T(-1), X);
+      ltdl::ltdl_solve(nv, w, lam.data(), dof_vend.data(), H, dinv, T(-1), X);
+      ltdl::ltdl_inverse(nv, ld, lam.data(), dof_vend.data(), H, dinv, E);
       T* Jn = J + 3 * nn * n;
       for (int64_t i = 0; i < nv; ++i) {
         std::memcpy(Jn + i * nv, X + i * w, sizeof(T) * nv);
         std::memcpy(Jn + nn + i * nv, X + i * w + nv, sizeof(T) * nv);
+        std::memcpy(Jn + 2 * nn + i * nv, E + i * ld, sizeof(T) * nv);
       }
-      ltdl::ltdl_inverse(nv, lam.data(), dof_vend.data(), H, dinv, Jn + 2 * nn);
     }
     for (int64_t i = 0; i < nv; ++i) bad_body[dof_body[i]] |= bad_dof[i];
     bool any = false;

@@ -7,9 +7,9 @@
 // has no fill-in:
 //   for k = n-1 .. 0:  d_k = H_kk;  for i = lambda(k), lambda(lambda(k)), ...:
 //                        a = H_ki / d_k;  H_ij -= a H_kj for j = i, lambda(i), ...;  H_ki = a
-// Solving M X = B: X <- L^-T X (rows i from the leaves: X_j -= L_ij X_i for the ancestors j of i),
-// X_i /= d_i, X <- L^-1 X (rows i from the root: X_i -= L_ij X_j). Rows of X are contiguous, so the row
-// updates vectorise over the right-hand sides.
+// Solving M X = B: X <- L^-T X (rows j from the leaves: X_j -= L_ij X_i for the descendants i of j),
+// X_i /= d_i, X <- L^-1 X (rows i from the root: X_i -= L_ij X_j for the ancestors j of i). Rows of X
+// are contiguous, so the updates vectorise over the right-hand sides.
 #pragma once
 
 #include <cstdint>
@@ -50,42 +50,72 @@ inline void ltdl_factor(int64_t nv, const int64_t* lam, T* H, const T* pivot_min
   }
 }
 
-// y -= a x over one row (distinct rows never alias: lets the compiler vectorise)
+// Solves work on column chunks of kChunk right-hand sides held in registers, each sweep a gather (one
+// load per multiply-add, no store in the inner loop): L^-T as y_j = b_j - sum over the subtree of j of
+// L_ij y_i (j from the leaves), L^-1 as x_i = x_i - sum over the ancestors j of i of L_ij x_j. Row
+// widths must be multiples of kChunk (callers pad their scratch).
+constexpr int64_t kChunk = 16;
+inline int64_t padded(int64_t w) { return (w + kChunk - 1) / kChunk * kChunk; }
+
+// X (nv x w, row-major, w a multiple of kChunk) <- alpha M^-1 X from the factors of ltdl_factor; vend from
+// dof_subtree_ends.
 template <typename T>
-inline void row_axpy(int64_t w, T a, const T* __restrict__ x, T* __restrict__ y) {
-  for (int64_t c = 0; c < w; ++c) y[c] -= a * x[c];
+inline void ltdl_solve(int64_t nv, int64_t w, const int64_t* lam, const int64_t* vend, const T* H, const T* dinv,
+                       T alpha, T* X) {
+  for (int64_t c0 = 0; c0 < w; c0 += kChunk) {
+    for (int64_t j = nv - 1; j >= 0; --j) {  // L^-T
+      T acc[kChunk];
+      T* xj = X + j * w + c0;
+      for (int c = 0; c < kChunk; ++c) acc[c] = xj[c];
+      for (int64_t i = j + 1; i < vend[j]; ++i) {
+        const T l = H[i * nv + j];
+        const T* xi = X + i * w + c0;
+        for (int c = 0; c < kChunk; ++c) acc[c] -= l * xi[c];
+      }
+      for (int c = 0; c < kChunk; ++c) xj[c] = acc[c];
+    }
+    for (int64_t i = 0; i < nv; ++i) {  // alpha D^-1, then L^-1
+      T acc[kChunk];
+      T* xi = X + i * w + c0;
+      const T s = alpha * dinv[i];
+      for (int c = 0; c < kChunk; ++c) acc[c] = s * xi[c];
+      for (int64_t j = lam[i]; j >= 0; j = lam[j]) {
+        const T l = H[i * nv + j];
+        const T* xj = X + j * w + c0;
+        for (int c = 0; c < kChunk; ++c) acc[c] -= l * xj[c];
+      }
+      for (int c = 0; c < kChunk; ++c) xi[c] = acc[c];
+    }
+  }
 }
 
-// X (nv x w, row-major) <- alpha M^-1 X from the factors of ltdl_factor.
+// X (nv x ld, row-major, ld >= nv a multiple of kChunk; the first nv columns) <- M^-1. As ltdl_solve with
+// X = E, except that L^-T leaves row j nonzero only in the columns of its subtree [j, vend[j]), which
+// that sweep exploits (a scatter over the few nonzeros).
 template <typename T>
-inline void ltdl_solve(int64_t nv, int64_t w, const int64_t* lam, const T* H, const T* dinv, T alpha, T* X) {
-  for (int64_t i = nv - 1; i >= 0; --i)  // L^-T
-    for (int64_t j = lam[i]; j >= 0; j = lam[j]) row_axpy(w, H[i * nv + j], X + i * w, X + j * w);
-  for (int64_t i = 0; i < nv; ++i) {  // alpha D^-1
-    const T s = alpha * dinv[i];
-    T* xi = X + i * w;
-    for (int64_t c = 0; c < w; ++c) xi[c] *= s;
-  }
-  for (int64_t i = 0; i < nv; ++i)  // L^-1
-    for (int64_t j = lam[i]; j >= 0; j = lam[j]) row_axpy(w, H[i * nv + j], X + j * w, X + i * w);
-}
-
-// X (nv x nv, row-major) <- M^-1 from the factors of ltdl_factor. As ltdl_solve with X = E, except that
-// during L^-T row i is nonzero only in the columns of its subtree, [i, vend[i]) (vend: the end of the
-// subtree of the dof's body in dof order), which the first sweep and the scaling exploit.
-template <typename T>
-inline void ltdl_inverse(int64_t nv, const int64_t* lam, const int64_t* vend, const T* H, const T* dinv, T* X) {
-  for (int64_t i = 0; i < nv * nv; ++i) X[i] = T(0);
-  for (int64_t i = 0; i < nv; ++i) X[i * nv + i] = T(1);
-  for (int64_t i = nv - 1; i >= 0; --i)  // L^-T
-    for (int64_t j = lam[i]; j >= 0; j = lam[j])
-      row_axpy(vend[i] - i, H[i * nv + j], X + i * nv + i, X + j * nv + i);
-  for (int64_t i = 0; i < nv; ++i) {  // D^-1
-    T* xi = X + i * nv;
-    for (int64_t c = i; c < vend[i]; ++c) xi[c] *= dinv[i];
-  }
-  for (int64_t i = 0; i < nv; ++i)  // L^-1
-    for (int64_t j = lam[i]; j >= 0; j = lam[j]) row_axpy(nv, H[i * nv + j], X + j * nv, X + i * nv);
+inline void ltdl_inverse(int64_t nv, int64_t ld, const int64_t* lam, const int64_t* vend, const T* H, const T* dinv,
+                         T* X) {
+  for (int64_t i = 0; i < nv * ld; ++i) X[i] = T(0);
+  for (int64_t i = 0; i < nv; ++i) X[i * ld + i] = T(1);
+  for (int64_t i = nv - 1; i >= 0; --i)  // L^-T: row i is final here, nonzero in [i, vend[i])
+    for (int64_t j = lam[i]; j >= 0; j = lam[j]) {
+      const T l = H[i * nv + j];
+      const T* xi = X + i * ld;
+      T* xj = X + j * ld;
+      for (int64_t c = i; c < vend[i]; ++c) xj[c] -= l * xi[c];
+    }
+  for (int64_t c0 = 0; c0 < ld; c0 += kChunk)
+    for (int64_t i = 0; i < nv; ++i) {  // D^-1, then L^-1
+      T acc[kChunk];
+      T* xi = X + i * ld + c0;
+      for (int c = 0; c < kChunk; ++c) acc[c] = dinv[i] * xi[c];
+      for (int64_t j = lam[i]; j >= 0; j = lam[j]) {
+        const T l = H[i * nv + j];
+        const T* xj = X + j * ld + c0;
+        for (int c = 0; c < kChunk; ++c) acc[c] -= l * xj[c];
+      }
+      for (int c = 0; c < kChunk; ++c) xi[c] = acc[c];
+    }
 }
 
 // vend of ltdl_inverse: for every dof, the end (exclusive, in dof order) of the subtree of its body.

@@ -25,25 +25,28 @@ namespace {
 template <typename T>
 void solve_kernel(const FlatModel<T>& m, int64_t N, const T* M, int64_t Ms, const T* B, int64_t Bs, int64_t c,
                   int64_t k, bool with_inverse, const T* pivot_min, T alpha, T* Xout, T* Minv, bool* singular) {
-  const int64_t nv = m.nv, w = c * k;
+  const int64_t nv = m.nv, w = ltdl::padded(c * k), ld = ltdl::padded(nv);
   const std::vector<int64_t> lam = ltdl::dof_parents(m), vend = ltdl::dof_subtree_ends(m);
   std::mutex mu;
   at::parallel_for(0, N, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> H(nv * nv), dinv(nv), X(nv * w);
+    std::vector<T> H(nv * nv), dinv(nv), X(nv * w, T(0)), E(nv * ld);
     std::vector<uint8_t> bad(nv, 0);
     for (int64_t n = begin; n < end; ++n) {
       std::memcpy(H.data(), M + n * Ms, sizeof(T) * nv * nv);
       ltdl::ltdl_factor(nv, lam.data(), H.data(), pivot_min, dinv.data(), bad.data());
-      if (w > 0) {
+      if (c * k > 0) {
         for (int64_t i = 0; i < nv; ++i)
           for (int64_t blk = 0; blk < c; ++blk)
             std::memcpy(X.data() + i * w + blk * k, B + n * Bs + (blk * nv + i) * k, sizeof(T) * k);
-        ltdl::ltdl_solve(nv, w, lam.data(), H.data(), dinv.data(), alpha, X.data());
+        ltdl::ltdl_solve(nv, w, lam.data(), vend.data(), H.data(), dinv.data(), alpha, X.data());
         for (int64_t i = 0; i < nv; ++i)
           for (int64_t blk = 0; blk < c; ++blk)
             std::memcpy(Xout + ((n * c + blk) * nv + i) * k, X.data() + i * w + blk * k, sizeof(T) * k);
       }
-      if (with_inverse) ltdl::ltdl_inverse(nv, lam.data(), vend.data(), H.data(), dinv.data(), Minv + n * nv * nv);
+      if (with_inverse) {
+        ltdl::ltdl_inverse(nv, ld, lam.data(), vend.data(), H.data(), dinv.data(), E.data());
+        for (int64_t i = 0; i < nv; ++i) std::memcpy(Minv + (n * nv + i) * nv, E.data() + i * ld, sizeof(T) * nv);
+      }
     }
     bool any = false;
     for (int64_t i = 0; i < nv; ++i) any = any || bad[i];
