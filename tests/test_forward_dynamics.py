@@ -176,6 +176,45 @@ def test_spherical_arm_vs_pinocchio(backend):
         assert rel(qdd, ref) < 1e-11
 
 
+@pytest.mark.parametrize("seed,n,floating", [(401, 8, False), (402, 7, True), (403, 9, True), (405, 8, True)])
+def test_random_trees_vs_pinocchio(seed, n, floating, backend, tmp_path):
+    """Random MJCF trees (tests/mjcf_gen.py, one joint per body: what Pinocchio's MJCF parser maps joint
+    by joint) with external wrenches, against pinocchio.aba; hinge/slide qpos = q + qpos0 (the MJCF ref).
+    Joints at the body origins (no anchors), so that our body frames are Pinocchio's joint frames (with an
+    anchor, our body frame is the joint frame at the anchor: the MuJoCo test covers that through
+    contact_wrench)."""
+    mujoco = pytest.importorskip("mujoco")
+    from mjcf_gen import random_mjcf_tree
+
+    xml = random_mjcf_tree(seed, n, floating=floating, multi_joint=False, joint_pos=False)
+    path = tmp_path / "tree.xml"
+    path.write_text(xml)
+    pm, m, mj = pin.buildModelFromMJCF(str(path)), tc.load_mjcf(xml), mujoco.MjModel.from_xml_string(xml)
+    assert pm.nv == m.nv
+    pm.gravity.linear = m.gravity.numpy()
+    q, qd, tau, fe = states(m, 4, seed)
+    qdd = tc.forward_dynamics(m, q, qd, tau, f_ext=fe)
+    pd = pm.createData()
+    ref = np.zeros(qdd.shape)
+    for k in range(q.shape[0]):
+        qp, vp, tp = np.zeros(pm.nq), np.zeros(pm.nv), np.zeros(pm.nv)
+        for name, t in zip(m.joint_names, m.joint_types):
+            j, s = pm.joints[pm.getJointId(name)], m.q_slice(name)
+            if t in ("free", "spherical"):
+                w = tc.so3.rotvec_to_quat(q[k, s][-3:]).numpy()
+                qp[j.idx_q:j.idx_q + j.nq] = [*q[k, s][:-3].numpy(), w[1], w[2], w[3], w[0]]
+            else:
+                jid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, name)
+                qp[j.idx_q] = float(q[k, s][0]) + mj.qpos0[mj.jnt_qposadr[jid]]
+            vp[j.idx_v:j.idx_v + j.nv] = qd[k, s].numpy()
+            tp[j.idx_v:j.idx_v + j.nv] = tau[k, s].numpy()
+        a = pin.aba(pm, pd, qp, vp, tp, pin_fext(m, pm, fe[k].numpy()))
+        for name in m.joint_names:
+            j = pm.joints[pm.getJointId(name)]
+            ref[k, m.q_slice(name)] = a[j.idx_v:j.idx_v + j.nv]
+    assert rel(qdd, ref) < 1e-11
+
+
 def test_cpp_matches_torch_reference():
     if not cd.has_op("aba"):
         pytest.skip("C++ aba kernel not built")
@@ -273,6 +312,19 @@ def test_gradcheck_mass_matrix(which, backend):
     m = spherical_model() if which == "spherical" else pair("panda")[0]
     q = states(m, 2, 63)[0]
     assert _gradcheck(lambda a: tc.mass_matrix(m, a), (q,))
+
+
+@pytest.mark.skipif(not cd.has_op("mass_matrix_solve"), reason="C++ kernels not built")
+def test_gradcheck_mass_matrix_inverse():
+    """MassMatrixInverseFn on a random floating MJCF tree (bodies of 0.3-3 kg: M^-1 within two decades),
+    C++ forward: the torch reference's world-frame CRBA leaves ~1e-12 of rounding in M^-1 at a base 1 m from
+    the origin, 1e-6 in central differences, too much for gradcheck's entrywise tolerance; the torch
+    backward is checked against central differences of the C++ forward below."""
+    pytest.importorskip("mujoco")
+    from mjcf_gen import random_mjcf_tree
+    m = tc.load_mjcf(random_mjcf_tree(402, 7, floating=True, multi_joint=False))
+    q = states(m, 2, 65)[0]
+    assert _gradcheck(lambda a: tc.mass_matrix_inverse(m, a), (q,))
 
 
 @pytest.mark.parametrize("which", ["spherical", "panda"])

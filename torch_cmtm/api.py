@@ -92,7 +92,7 @@ def external_wrench(model: Model, q, qd, qdd, gravity=None, f_ext=None) -> torch
 
 
 def zmp(model: Model, q, qd, qdd, plane_height: float = 0.0, gravity=None, f_ext=None) -> torch.Tensor:
-    """Zero-moment point (..., 2) on the plane ``z = plane_height`` (Eq. 40 generalised, DESIGN.md) of
+    """Zero-moment point (..., 2) on the plane ``z = plane_height`` (Eq. 40 generalised to that plane) of
     :func:`external_wrench` (``f_ext`` as in :func:`inverse_dynamics`)."""
     m, q, qd, qdd = check_state(model, "zmp", q, qd, qdd, need=("q", "qd", "qdd"))
     fe = check_f_ext(m, "zmp", f_ext, q)
