@@ -6,7 +6,7 @@ stop there within 0.35 s, with at most half of its rated torques (43.5 Nm for jo
 5-7; the URDF says 87 and 12 Nm) and inside its joint limits.
 
 - Decision variables: one torque per joint and time step, ``tau = tau_max tanh(u)``, so the torque
-  limits hold by construction (the wrist joints saturate on the way);
+  limits hold by construction;
 - dynamics: :func:`torch_cmtm.rollout` (RK4 on the configuration manifold, gravity on); the whole
   trajectory is a differentiable function of the torques through the analytic forward-dynamics backward
   (one ``M^-1`` solve and one inverse-dynamics VJP per stage, never autograd through the recursion);
@@ -215,8 +215,8 @@ def main(argv=None):
         _, st_fd = solve(prob, prob.grad_fd, iters, "finite-difference gradients")
         res["fd"] = st_fd
         print(f"  analytic gradients: {st_fd['seconds'] / st['seconds']:.1f}x faster to a solution")
-    print(f"result: tool point {out['error'] * 1e3:.2f} mm from the target ({out['error_fine'] * 1e3:.2f} mm "
-          f"re-simulated with dt/4), final joint speed {out['speed']:.3f} rad/s, max |tau|/tau_max "
+    print(f"result: tool point {out['error'] * 1e6:.1f} um from the target ({out['error_fine'] * 1e6:.1f} um "
+          f"re-simulated with dt/4), final joint speed {out['speed']:.1e} rad/s, max |tau|/tau_max "
           f"{out['torque_ratio']:.3f} ({100 * out['saturated']:.0f} % of the torques within 2 % of the limit), "
           f"smallest joint-limit margin {out['limit_margin']:.3f} rad")
     if args.out:
