@@ -28,6 +28,13 @@ DISABLE = ("mjDSBL_CONSTRAINT", "mjDSBL_SPRING", "mjDSBL_DAMPER", "mjDSBL_ACTUAT
            "mjDSBL_FRICTIONLOSS", "mjDSBL_LIMIT", "mjDSBL_EQUALITY")
 
 
+@pytest.fixture(autouse=True)
+def _mujoco_log_elsewhere(tmp_path, monkeypatch):
+    """MuJoCo appends its warnings (deprecated attributes of some gymnasium files) to MUJOCO_LOG.TXT in the
+    working directory: keep it out of the checkout."""
+    monkeypatch.chdir(tmp_path)
+
+
 def rigid(mj):
     """The MjModel reduced to rigid-body dynamics (in place), constants recomputed."""
     for flag in DISABLE:
