@@ -16,7 +16,7 @@ Everything is batched over leading dimensions, any dtype/device the dynamics acc
 """
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Tuple
 
 import torch
 
