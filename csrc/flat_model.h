@@ -1,10 +1,11 @@
 // Flattened robot model for the C++ kernels of torch_cmtm.
 //
-// The Python side (torch_cmtm/_cpp.py::flat_model) packs a torch_cmtm.Model once into two contiguous
-// 1-D tensors, cached on the model as ``model._cpp``:
+// The Python side (torch_cmtm/_cpp.py::packed) packs a torch_cmtm.Model once into two contiguous
+// 1-D tensors, cached on the model as ``model._cpp`` (the only packing; every kernel takes it):
 //
 //   ints  (int64):  [nb, nv, nl, parent[nb], jtype[nb], q_start[nb], nqj[nb], link_body[nl]]
 //   reals (model dtype): per body  R0 (3x3 row-major) | p0 (3) | axis (3) | M (6x6 row-major, Eq. 16)
+//                        (axis: the unit joint axis; a planar joint's plane normal n)
 //                        then per link  link_R (3x3) | link_p (3)
 //
 // Bodies are in depth-first order (parent[b] < b), exactly as in torch_cmtm.model.Model. The relative
@@ -21,7 +22,10 @@
 
 namespace tcm {
 
-enum JointType : int64_t { FIXED = 0, REVOLUTE = 1, PRISMATIC = 2, SPHERICAL = 3, FREE = 4 };
+// torch_cmtm.model's joint types. Adding one: joint_nq below, joint_transform / K_times / KT_times in
+// recursion.h and coordinate_grad_kernel in vjp.cpp (the only per-type switches of the kernels).
+enum JointType : int64_t { FIXED = 0, REVOLUTE = 1, PRISMATIC = 2, SPHERICAL = 3, FREE = 4, PLANAR = 5 };
+constexpr int64_t kLastJointType = PLANAR;
 
 constexpr int64_t kHeader = 3;       // nb, nv, nl
 constexpr int64_t kBodyReals = 51;   // R0 9 + p0 3 + axis 3 + M 36
@@ -30,7 +34,7 @@ constexpr int64_t kLinkReals = 12;   // R 9 + p 3
 inline int64_t joint_nq(int64_t t) {
   switch (t) {
     case REVOLUTE: case PRISMATIC: return 1;
-    case SPHERICAL: return 3;
+    case SPHERICAL: case PLANAR: return 3;
     case FREE: return 6;
     default: return 0;
   }
@@ -82,7 +86,7 @@ inline void check_flat_model(const at::Tensor& ints, const at::Tensor& reals) {
   for (int64_t b = 0; b < nb; ++b) {
     TORCH_CHECK(parent[b] >= -1 && parent[b] < b, "torch_cmtm._C: body ", b, " has parent ", parent[b],
                 " (bodies must be in depth-first order, parent < child)");
-    TORCH_CHECK(jtype[b] >= FIXED && jtype[b] <= FREE, "torch_cmtm._C: body ", b, " has unknown joint type ",
+    TORCH_CHECK(jtype[b] >= FIXED && jtype[b] <= kLastJointType, "torch_cmtm._C: body ", b, " has unknown joint type ",
                 jtype[b]);
     TORCH_CHECK(nqj[b] == joint_nq(jtype[b]), "torch_cmtm._C: body ", b, " has nqj=", nqj[b],
                 " but joint type ", jtype[b], " needs ", joint_nq(jtype[b]));
@@ -156,32 +160,58 @@ inline at::Tensor check_base_acc(const at::Tensor& ba, const char* fn, int64_t N
   return ba.contiguous();
 }
 
-// Optional external wrenches f_ext (N, nb, 6), body frame, [force; moment] about the body origin.
-// Returns them contiguous, or an undefined tensor when absent.
+// Optional external wrenches f_ext (N, nb, 6), or (nb, 6) for one state (single), body frame,
+// [force; moment] about the body origin. Returns them contiguous, or an undefined tensor when absent.
 inline at::Tensor check_f_ext(const std::optional<at::Tensor>& f_ext, const char* fn, int64_t N,
-                              const at::Tensor& ints, const at::Tensor& reals) {
+                              const at::Tensor& ints, const at::Tensor& reals, bool single = false) {
   if (!f_ext.has_value() || !f_ext->defined()) return at::Tensor();
   const at::Tensor& f = *f_ext;
   const int64_t nb = ints.data_ptr<int64_t>()[0];
   TORCH_CHECK(f.device().is_cpu(), fn, ": f_ext must be a CPU tensor, got device ", f.device());
   TORCH_CHECK(f.scalar_type() == reals.scalar_type(), fn, ": f_ext has dtype ", f.scalar_type(),
               " but the model is ", reals.scalar_type());
-  TORCH_CHECK(f.dim() == 3 && f.size(0) == N && f.size(1) == nb && f.size(2) == 6, fn, ": f_ext has shape ",
-              f.sizes(), ", expected (", N, ", ", nb, ", 6)");
+  if (single) {
+    TORCH_CHECK(f.dim() == 2 && f.size(0) == nb && f.size(1) == 6, fn, ": f_ext has shape ", f.sizes(),
+                ", expected (", nb, ", 6) for one state");
+  } else {
+    TORCH_CHECK(f.dim() == 3 && f.size(0) == N && f.size(1) == nb && f.size(2) == 6, fn, ": f_ext has shape ",
+                f.sizes(), ", expected (", N, ", ", nb, ", 6)");
+  }
   return f.contiguous();
 }
 
 // The inputs of every kernel that runs the forward recursion: q, qd, qdd (N, nv) and the base
-// acceleration, validated against the model and made contiguous.
+// acceleration, validated against the model and made contiguous. With one_state, q, qd, qdd may also be
+// a single state (nv,) (single: N = 1; the caller returns its output without the batch dim).
 struct StateInputs {
   int64_t N = 0, nv = 0, ba_stride = 0;
+  bool single = false;
   at::Tensor q, qd, qdd, ba;
 };
 
 inline StateInputs check_state_inputs(const char* fn, const at::Tensor& ints, const at::Tensor& reals,
                                       const at::Tensor& q, const at::Tensor& qd, const at::Tensor& qdd,
-                                      const at::Tensor& base_acc) {
+                                      const at::Tensor& base_acc, bool one_state = false) {
   StateInputs s;
+  if (one_state && q.dim() == 1) {  // one state: N = 1, no reshapes (the sizes are all that differ)
+    check_flat_model(ints, reals);
+    s.single = true;
+    s.N = 1;
+    s.nv = ints.data_ptr<int64_t>()[1];
+    auto one = [&](const at::Tensor& x, const char* name) {
+      TORCH_CHECK(x.device().is_cpu(), fn, ": ", name, " must be a CPU tensor, got device ", x.device());
+      TORCH_CHECK(x.scalar_type() == reals.scalar_type(), fn, ": ", name, " has dtype ", x.scalar_type(),
+                  " but the model is ", reals.scalar_type(), " (cast the model with model.to(dtype))");
+      TORCH_CHECK(x.dim() == 1 && x.size(0) == s.nv, fn, ": ", name, " has shape ", x.sizes(), ", expected (",
+                  s.nv, ",)");
+      return x.contiguous();
+    };
+    s.q = one(q, "q");
+    s.qd = one(qd, "qd");
+    s.qdd = one(qdd, "qdd");
+    s.ba = check_base_acc(base_acc, fn, 1, reals, &s.ba_stride);
+    return s;
+  }
   s.N = check_q(ints, reals, q, fn);
   s.nv = ints.data_ptr<int64_t>()[1];
   s.q = q.contiguous();

@@ -13,152 +13,24 @@
 //   columns: Y_b = H^_b J_(b,b) - [f_b^{p(b)} ^.] K_b [E 0 0] (Eq. 32) for b's dofs, descendant columns
 //            pushed up through B_c^T; tau of b from its descendants is K_b^T times them;
 //   world:   F_ex = sum over roots B_b^T (columns of the root), Eq. (39, 41).
+// Its world-frame form, one sample or one block of lanes, is der::dynamics_jacobians_sample (derivatives.h,
+// shared with the forward-dynamics Jacobians of aba_derivatives.cpp); this file adds the batch loops.
+#include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
 #include <torch/library.h>
 
 #include <cstring>
+#include <optional>
 #include <tuple>
 #include <vector>
 
 #include "derivatives.h"
+#include "lanes.h"
 #include "recursion.h"
 
 namespace tcm {
 namespace {
-
-// World-frame form of the same recursion. With the world poses A_b = A(p_b, R_b) and
-// W_b = [[A_b^-1, 0], [-[v_b .] A_b^-1, A_b^-1]] (the (v, dv) part of X_b^-1 of Eq. 10), the sparse X^ of
-// Eq. (25) factors as X^_{j<-k} = W_j W_k^-1 (since B [v_p .] = [vp .] B), and Eq. (33)'s
-// H^_j X^_{j<-k} = A_j^T G_j W_k^-1 with G_j = sum over the subtree of j of A_c^-T H_c W_c = [Dg_j, Mg_j]:
-//   Mg_j = sum_c M_c^W,   Dg_j = sum_c -( [h_c^W ^.] + [v_c^W .]^T M_c^W + M_c^W [v_c^W .] )
-// (world inertia M^W = A^-T M A^-1, twist v^W = A v, momentum h^W = M^W v^W; cross products are
-// equivariant). So the rows pushed up through X^ are the world rows S_j^T G_j (S_j = A_j K_j), the
-// columns X^_{W<-k} J_(k,k) = (A_k J_v, A_k (J_a + [v_k .] J_v)), the descendant columns pushed up
-// through B^T are A_k^-T Y_k = G_k cW - [S_k .]^T f_k^W, and the world's row of F_ex is the sum of
-// those: every push of the level-by-level recursion collapses into one transform per dof.
-
-// World inertia A^-T M A^-1 for A = A(p, R) from the structured M = [[m E, -[mc x]], [[mc x], I_O]].
-template <typename T>
-inline void world_inertia(const T* M, const T* R, const T* p, T* O) {
-  const T mass = M[0];
-  const T mc[3] = {-M[6 * 4 + 2], M[6 * 3 + 2], -M[6 * 3 + 1]};  // M21 = [mc x]
-  T I[9], RI[9], Iw[9], y[3];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) I[3 * i + j] = M[6 * (3 + i) + 3 + j];
-  sm::mm3(R, I, RI);
-  for (int i = 0; i < 3; ++i)  // R I R^T
-    for (int j = 0; j < 3; ++j) Iw[3 * i + j] = RI[3 * i] * R[3 * j] + RI[3 * i + 1] * R[3 * j + 1] + RI[3 * i + 2] * R[3 * j + 2];
-  sm::mv3(R, mc, y);  // R mc
-  // I_W = R I R^T - m [p x]^2 - [p x][y x] - [y x][p x];  [a x][b x] = b a^T - (a.b) E
-  const T pp = sm::dot3(p, p), py = sm::dot3(p, y);
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j)
-      Iw[3 * i + j] += -mass * (p[j] * p[i] - (i == j ? pp : T(0))) - (y[i] * p[j] - (i == j ? py : T(0))) -
-                       (p[i] * y[j] - (i == j ? py : T(0)));
-  T c[3] = {y[0] + mass * p[0], y[1] + mass * p[1], y[2] + mass * p[2]};  // m c^W
-  const T C[9] = {T(0), -c[2], c[1], c[2], T(0), -c[0], -c[1], c[0], T(0)};
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) {
-      O[6 * i + j] = i == j ? mass : T(0);
-      O[6 * i + 3 + j] = -C[3 * i + j];
-      O[6 * (3 + i) + j] = C[3 * i + j];
-      O[6 * (3 + i) + 3 + j] = Iw[3 * i + j];
-    }
-}
-
-template <typename T>
-void dynamics_jacobians_sample(const FlatModel<T>& m, const int64_t* vend, const T* Rw, const T* pw, const T* v,
-                               const T* vp, const T* ap, const T* fj, const T* qd, T* Mg, T* Dg, T* Row, T* Sw,
-                               T* Col, T* out, T* wr) {
-  const int64_t nb = m.nb, nv = m.nv, nn = nv * nv;
-  std::memset(out, 0, sizeof(T) * 3 * nn);
-  for (int64_t b = 0; b < nb; ++b) {  // per-body world terms of G
-    const T *R = Rw + 9 * b, *p = pw + 3 * b;
-    T *Mgb = Mg + 36 * b, *Dgb = Dg + 36 * b, vw[6], h[6], e[6], c1[6], Mc[6], Cc[36];
-    world_inertia(m.M(b), R, p, Mgb);
-    sm::transform_motion(R, p, v + 6 * b, vw);
-    sm::mv6(Mgb, vw, h);
-    for (int i = 0; i < 6; ++i) {  // column i of [v .]^T M^W
-      for (int r = 0; r < 6; ++r) Mc[r] = Mgb[6 * r + i];
-      sm::cross_force_dual(vw, Mc, c1);
-      for (int r = 0; r < 6; ++r) Cc[6 * r + i] = c1[r];
-    }
-    for (int i = 0; i < 6; ++i) {
-      sm::zero6(e);
-      e[i] = T(1);
-      sm::cross_force_dual(e, h, c1);  // column i of [h ^.]
-      for (int r = 0; r < 6; ++r) Dgb[6 * r + i] = -(c1[r] + Cc[6 * r + i] + Cc[6 * i + r]);
-    }
-  }
-  for (int64_t b = nb - 1; b >= 0; --b) {
-    const int64_t s = m.q_start[b], n = m.nqj[b], ve = vend[b], par = m.parent[b];
-    T *Mgb = Mg + 36 * b, *Dgb = Dg + 36 * b;
-    const T *R = Rw + 9 * b, *p = pw + 3 * b;
-    if (n) {
-      T vj[6], fw[6];
-      der::joint_twist(m, b, qd, vj);
-      sm::transform_force(R, p, fj + 6 * b, fw);
-      for (int i = 0; i < n; ++i) {  // world axes and world rows S^T G
-        T k[6];
-        const int64_t col = s + i;
-        der::K_col(m, b, i, k);
-        sm::transform_motion(R, p, k, Sw + 6 * col);
-        der::mtv6(Dgb, Sw + 6 * col, Row + 12 * col);
-        der::mtv6(Mgb, Sw + 6 * col, Row + 12 * col + 6);
-      }
-      for (int i = 0; i < n; ++i) {
-        const int64_t col = s + i;
-        T k[6], vk[6], ak[6], t[6], ja[6], x[6];
-        der::K_col(m, b, i, k);
-        const T* S = Sw + 6 * col;
-        sm::cross_motion(vp + 6 * b, k, vk);  // J_v of dq: [vp .] K
-        sm::cross_motion(ap + 6 * b, k, ak);
-        sm::cross_motion(vj, vk, t);
-        sm::cross_motion(v + 6 * b, vk, x);
-        for (int r = 0; r < 6; ++r) ja[r] = ak[r] - t[r] + x[r];  // J_a + [v .] J_v
-        T cq_v[6], cq_a[6], cd_a[6];
-        sm::transform_motion(R, p, vk, cq_v);   // also the dqd column's J_a
-        sm::transform_motion(R, p, ja, cq_a);
-        sm::cross_motion(v + 6 * b, k, x);
-        for (int r = 0; r < 6; ++r) x[r] += vk[r];
-        sm::transform_motion(R, p, x, cd_a);    // dqd: A (J_a + [v .] K), J_a = [vp .] K
-        for (int64_t j = s; j < ve; ++j) {  // tau_j, j in the subtree: world row . world column
-          const T *rv = Row + 12 * j, *ra = rv + 6;
-          out[j * nv + col] = der::dot6(rv, cq_v) + der::dot6(ra, cq_a);
-          out[nn + j * nv + col] = der::dot6(rv, S) + der::dot6(ra, cd_a);
-          out[2 * nn + j * nv + col] = der::dot6(ra, S);
-        }
-        for (int64_t kk = s + n; kk < ve; ++kk) {  // tau of b from descendant columns
-          out[col * nv + kk] = der::dot6(S, Col + 18 * kk);
-          out[nn + col * nv + kk] = der::dot6(S, Col + 18 * kk + 6);
-          out[2 * nn + col * nv + kk] = der::dot6(S, Col + 18 * kk + 12);
-        }
-        // A^-T Y = G cW - [S .]^T f^W (the [f ^.] term of Eq. 32)
-        T d1[6], d2[6], cf[6];
-        T* Y = Col + 18 * col;
-        sm::mv6(Dgb, cq_v, d1);
-        sm::mv6(Mgb, cq_a, d2);
-        sm::cross_force_dual(S, fw, cf);
-        for (int r = 0; r < 6; ++r) Y[r] = d1[r] + d2[r] - cf[r];
-        sm::mv6(Dgb, S, d1);
-        sm::mv6(Mgb, cd_a, d2);
-        for (int r = 0; r < 6; ++r) Y[6 + r] = d1[r] + d2[r];
-        sm::mv6(Mgb, S, Y + 12);
-      }
-    }
-    if (par >= 0) {
-      T *Mgp = Mg + 36 * par, *Dgp = Dg + 36 * par;
-      for (int r = 0; r < 36; ++r) {
-        Mgp[r] += Mgb[r];
-        Dgp[r] += Dgb[r];
-      }
-    }
-  }
-  // the world's row of Eq. (39, 41): F_ex columns are the world-frame columns themselves
-  for (int t = 0; t < 3; ++t)
-    for (int r = 0; r < 6; ++r)
-      for (int64_t kk = 0; kk < nv; ++kk) wr[t * 6 * nv + r * nv + kk] = Col[18 * kk + 6 * t + r];
-}
 
 template <typename T>
 void dynamics_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* Rw, const T* pw, const T* v,
@@ -171,34 +43,51 @@ void dynamics_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* Rw, co
     T *Mg = scratch.data(), *Dg = Mg + 36 * nb, *Row = Dg + 36 * nb, *Sw = Row + 12 * nv, *Col = Sw + 6 * nv;
     for (int64_t n = begin; n < stop; ++n) {
       const int64_t o6 = 6 * nb * n;
-      dynamics_jacobians_sample(m, vend.data(), Rw + 9 * nb * n, pw + 3 * nb * n, v + o6, vp + o6, ap + o6,
-                                fj + o6, qd + nv * n, Mg, Dg, Row, Sw, Col, out + 3 * nv * nv * n,
-                                wr + 18 * nv * n);
+      der::dynamics_jacobians_sample(m, vend.data(), Rw + 9 * nb * n, pw + 3 * nb * n, v + o6, vp + o6, ap + o6,
+                                     fj + o6, qd + nv * n, Mg, Dg, Row, Sw, Col, out + 3 * nv * nv * n,
+                                     wr + 18 * nv * n);
     }
   });
 }
 
-// rnea_jacobians: the same from the inputs (q, qd, qdd, base_acc): each sample's forward states
-// (world poses, twists, parent motion, joint forces) are computed into a per-chunk scratch first
-// (forward_sample of recursion.h), so no per-body state tensor is materialised.
+// rnea_jacobians: the same from the inputs (q, qd, qdd, base_acc, optional f_ext): each block's forward
+// states (world poses, twists, parent motion, joint forces) are computed into a per-thread scratch first
+// (der::rnea_jacobians_block), W samples per step (lanes.h), so no per-body state tensor is materialised.
 template <typename T>
 void rnea_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
-                           int64_t ba_stride, const T* fext, T* out, T* wr) {
+                           int64_t ba_stride, const T* fext, T* out, T* wr, lanes::Flag& bad) {
   const int64_t nb = m.nb, nv = m.nv;
   std::vector<int64_t> end, vend;
   der::subtree_ends(m, end, vend);
-  at::parallel_for(0, N, 1, [&](int64_t begin, int64_t stop) {
-    std::vector<T> scratch(72 * nb + 36 * nv + 54 * nb);
-    T *Mg = scratch.data(), *Dg = Mg + 36 * nb, *Row = Dg + 36 * nb, *Sw = Row + 12 * nv, *Col = Sw + 6 * nv;
-    T *R = Col + 18 * nv, *p = R + 9 * nb, *Rr = p + 3 * nb, *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb,
-      *vp = a + 6 * nb, *ap = vp + 6 * nb, *fj = ap + 6 * nb;
-    for (int64_t n = begin; n < stop; ++n) {
-      forward_sample<T>(m, q + nv * n, qd + nv * n, qdd + nv * n, ba + ba_stride * n, R, p, Rr, pr, v, a, vp, ap,
-                        nullptr, fj, fext ? fext + 6 * nb * n : nullptr);
-      dynamics_jacobians_sample(m, vend.data(), R, p, v, vp, ap, fj, qd + nv * n, Mg, Dg, Row, Sw, Col,
-                                out + 3 * nv * nv * n, wr + 18 * nv * n);
+  auto body = [&](auto tag, int64_t n0) {
+    using V = typename decltype(tag)::type;
+    const int64_t no = 3 * nv * nv, nw = 18 * nv;
+    V* buf = lanes::scratch<V>(der::rnea_jacobians_scratch(nb, nv) + 3 * nv + 6 + no + nw + (fext ? 6 * nb : 0));
+    V *qv = buf + der::rnea_jacobians_scratch(nb, nv), *qdv = qv + nv, *qddv = qdv + nv, *bav = qddv + nv,
+      *o = bav + 6, *w = o + no, *fv = w + nw;
+    if constexpr (!lanes::is_pack<V>()) {  // one sample: write straight into its output rows
+      o = out + n0 * no;
+      w = wr + n0 * nw;
     }
-  });
+    bad |= lanes::load(q, nv, n0, nv, qv) | lanes::load(qd, nv, n0, nv, qdv) | lanes::load(qdd, nv, n0, nv, qddv);
+    if (fext) bad |= lanes::load(fext, 6 * nb, n0, 6 * nb, fv);
+    if (ba_stride) lanes::load(ba, ba_stride, n0, 6, bav); else sm::copy6(ba, bav);
+    der::rnea_jacobians_block(m, vend.data(), qv, qdv, qddv, bav, fext ? static_cast<const V*>(fv) : nullptr, buf,
+                              o, w);
+    if constexpr (lanes::is_pack<V>()) {
+      lanes::store(o, no, out, no, n0);
+      lanes::store(w, nw, wr, nw, n0);
+    }
+  };
+  // A block's output (3 nv^2 values per lane) must stay in the core's L2 cache: for large trees (nv ~ 100)
+  // the lanes would thrash it, and the scalar path is faster. The choice depends on the model only.
+  if (der::lanes_fit_l2<T>(3 * nv * nv)) {
+    lanes::batch_for<T>(N, body);
+  } else {
+    at::parallel_for(0, N, 1, [&](int64_t b, int64_t e) {
+      for (int64_t n = b; n < e; ++n) body(lanes::Tag<T>{}, n);
+    });
+  }
 }
 
 // state_jacobians: J_(b,k) = X^_b J_(p,k) for ancestors' dofs k (Eq. 25), J_(b,b) for b's own (Eq. 27).
@@ -331,12 +220,14 @@ std::tuple<at::Tensor, at::Tensor> rnea_jacobians(const at::Tensor& ints, const 
   const at::Tensor &q = in.q, &qd = in.qd, &qdd = in.qdd, &ba = in.ba;
   at::Tensor out = at::empty({N, 3, nv, nv}, qd.options());
   at::Tensor wr = at::empty({N, 3, 6, nv}, qd.options());
+  lanes::Flag bad;
   AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_rnea_jacobians", [&] {
     const auto m = view_model<scalar_t>(ints, reals);
     auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
     rnea_jacobians_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, fext.defined() ? P(fext) : nullptr,
-                                    P(out), P(wr));
+                                    P(out), P(wr), bad);
   });
+  TORCH_CHECK_VALUE(!bad, fn, ": q, qd, qdd or f_ext contains non-finite values (NaN or inf)");
   return {out, wr};
 }
 
@@ -354,27 +245,6 @@ at::Tensor state_jacobians(const at::Tensor& ints, const at::Tensor& reals, cons
 }
 
 }  // namespace
-
-// Per-sample entry point of rnea_jacobians for other kernels (aba_derivatives.cpp), declared in
-// derivatives.h: the forward states of one sample into `scratch` (der::rnea_jacobians_scratch reals),
-// then tau's Jacobians (3 x nv x nv) into `out` and F_ex's (3 x 6 x nv) into `wr`.
-namespace der {
-template <typename T>
-void rnea_jacobians_sample(const FlatModel<T>& m, const int64_t* vend, const T* q, const T* qd, const T* qdd,
-                           const T* ba, const T* fext, T* scratch, T* out, T* wr) {
-  const int64_t nb = m.nb, nv = m.nv;
-  T *Mg = scratch, *Dg = Mg + 36 * nb, *Row = Dg + 36 * nb, *Sw = Row + 12 * nv, *Col = Sw + 6 * nv;
-  T *R = Col + 18 * nv, *p = R + 9 * nb, *Rr = p + 3 * nb, *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb,
-    *vp = a + 6 * nb, *ap = vp + 6 * nb, *fj = ap + 6 * nb;
-  forward_sample<T>(m, q, qd, qdd, ba, R, p, Rr, pr, v, a, vp, ap, nullptr, fj, fext);
-  dynamics_jacobians_sample(m, vend, R, p, v, vp, ap, fj, qd, Mg, Dg, Row, Sw, Col, out, wr);
-}
-template void rnea_jacobians_sample<float>(const FlatModel<float>&, const int64_t*, const float*, const float*,
-                                           const float*, const float*, const float*, float*, float*, float*);
-template void rnea_jacobians_sample<double>(const FlatModel<double>&, const int64_t*, const double*,
-                                            const double*, const double*, const double*, const double*, double*,
-                                            double*, double*);
-}  // namespace der
 }  // namespace tcm
 
 TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {

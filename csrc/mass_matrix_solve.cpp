@@ -1,5 +1,6 @@
 // alpha M^-1 B (and M^-1) for a batch of joint-space inertia matrices by their sparse LTDL factorisation
-// (ltdl.h, the twin of torch_cmtm/algorithms/forward_dynamics.py::ltdl_factor / ltdl_solve).
+// (ltdl.h, the twin of torch_cmtm/algorithms/forward_dynamics.py::ltdl_factor / ltdl_solve), one sample
+// at a time (the solves vectorise over the right-hand sides).
 //
 // Registered as torch.ops.torch_cmtm.mass_matrix_solve; the wrapper is
 // torch_cmtm/_cpp_derivatives.py::mass_matrix_solve.
@@ -15,39 +16,42 @@
 #include <vector>
 
 #include "flat_model.h"
+#include "lanes.h"
 #include "ltdl.h"
 
 namespace tcm {
 namespace {
 
-// One sample: factor M, then X = alpha M^-1 [B_0 | ... | B_{c-1}] written to the c blocks of Xout (each
-// nv x k) and, with_inverse, M^-1 to Minv.
+// One sample at a time: factor M, then X = alpha M^-1 [B_0 | ... | B_{c-1}] written to the c blocks of
+// Xout (each nv x k) and, with_inverse, M^-1 to Minv. nonfinite is set when M or B holds NaN or inf.
 template <typename T>
 void solve_kernel(const FlatModel<T>& m, int64_t N, const T* M, int64_t Ms, const T* B, int64_t Bs, int64_t c,
-                  int64_t k, bool with_inverse, const T* pivot_min, T alpha, T* Xout, T* Minv, bool* singular) {
-  const int64_t nv = m.nv, w = ltdl::padded(c * k), ld = ltdl::padded(nv);
+                  int64_t k, bool with_inverse, const T* pivot_min, T alpha, T* Xout, T* Minv, bool* singular,
+                  lanes::Flag& nonfinite) {
+  const int64_t nv = m.nv, w = c * k;
   const std::vector<int64_t> lam = ltdl::dof_parents(m), vend = ltdl::dof_subtree_ends(m);
   std::mutex mu;
   at::parallel_for(0, N, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> H(nv * nv), dinv(nv), X(nv * w, T(0)), E(nv * ld);
+    std::vector<T> H(nv * nv), dinv(nv), X(nv * w), E(nv * nv);
     std::vector<uint8_t> bad(nv, 0);
+    T acc = T(0);  // 0 while every input is finite
     for (int64_t n = begin; n < end; ++n) {
-      std::memcpy(H.data(), M + n * Ms, sizeof(T) * nv * nv);
+      for (int64_t i = 0; i < nv * nv; ++i) acc += (H[i] = M[n * Ms + i]) * T(0);
       ltdl::ltdl_factor(nv, lam.data(), H.data(), pivot_min, dinv.data(), bad.data());
-      if (c * k > 0) {
+      if (w > 0) {
         for (int64_t i = 0; i < nv; ++i)
           for (int64_t blk = 0; blk < c; ++blk)
-            std::memcpy(X.data() + i * w + blk * k, B + n * Bs + (blk * nv + i) * k, sizeof(T) * k);
-        ltdl::ltdl_solve(nv, w, lam.data(), vend.data(), H.data(), dinv.data(), alpha, X.data());
+            for (int64_t j = 0; j < k; ++j) acc += (X[i * w + blk * k + j] = B[n * Bs + (blk * nv + i) * k + j]) * T(0);
+        ltdl::ltdl_solve(nv, w, w, lam.data(), vend.data(), H.data(), dinv.data(), alpha, X.data());
         for (int64_t i = 0; i < nv; ++i)
           for (int64_t blk = 0; blk < c; ++blk)
             std::memcpy(Xout + ((n * c + blk) * nv + i) * k, X.data() + i * w + blk * k, sizeof(T) * k);
       }
       if (with_inverse) {
-        ltdl::ltdl_inverse(nv, ld, lam.data(), vend.data(), H.data(), dinv.data(), E.data());
-        for (int64_t i = 0; i < nv; ++i) std::memcpy(Minv + (n * nv + i) * nv, E.data() + i * ld, sizeof(T) * nv);
+        ltdl::ltdl_inverse<T>(nv, nv, lam.data(), vend.data(), H.data(), dinv.data(), Minv + n * nv * nv);
       }
     }
+    nonfinite |= acc != acc;
     bool any = false;
     for (int64_t i = 0; i < nv; ++i) any = any || bad[i];
     if (any) {
@@ -96,12 +100,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mass_matrix_solve(const at::Tenso
   at::Tensor X = at::empty({N, c, nv, k}, M.options());
   at::Tensor Minv = with_inverse ? at::empty({N, nv, nv}, M.options()) : at::empty({0}, M.options());
   at::Tensor singular = at::zeros({nv}, M.options().dtype(at::kBool));
+  lanes::Flag bad;
   AT_DISPATCH_FLOATING_TYPES(M.scalar_type(), "torch_cmtm_mass_matrix_solve", [&] {
     const auto m = view_model<scalar_t>(ints, reals);
     solve_kernel<scalar_t>(m, N, M.data_ptr<scalar_t>(), Ms, B.data_ptr<scalar_t>(), Bs, c, k, with_inverse,
                            pivot_min.data_ptr<scalar_t>(), static_cast<scalar_t>(alpha), X.data_ptr<scalar_t>(),
-                           with_inverse ? Minv.data_ptr<scalar_t>() : nullptr, singular.data_ptr<bool>());
+                           with_inverse ? Minv.data_ptr<scalar_t>() : nullptr, singular.data_ptr<bool>(), bad);
   });
+  TORCH_CHECK_VALUE(!bad, fn, ": M or B contains non-finite values (NaN or inf)");
   return {X, Minv, singular};
 }
 

@@ -2,22 +2,64 @@
 from __future__ import annotations
 
 import os
+import site
 
 import numpy as np
+import pinocchio as pin
 import torch
 
 import torch_cmtm as tc
 
+# worst relative error seen per comparison label (see assert_rel); ``pytest --oracle-errors`` prints them,
+# which is how the tolerances of the oracle tests were chosen (about 100x above the measured worst)
+MEASURED: dict = {}
+
+
+def _np(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().double().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def rel_error(ours, ref, floor: float = 0.0) -> float:
+    """``max |ours - ref| / max(max |ref|, floor)``: the error relative to the quantity's scale over all
+    the states compared (``floor`` keeps near-zero quantities from dividing by ~0)."""
+    a, b = _np(ours), _np(ref)
+    assert a.shape == b.shape, f"shape {a.shape} vs {b.shape}"
+    if b.size == 0:
+        return 0.0
+    scale = max(float(np.abs(b).max()), floor, 1e-300)
+    return float(np.abs(a - b).max()) / scale
+
+
+def record(what: str, err: float) -> float:
+    """Remember the worst ``err`` seen for the comparison ``what`` (printed by ``--oracle-errors``)."""
+    key = what.split(": ")[0]
+    MEASURED[key] = max(MEASURED.get(key, 0.0), err)
+    return err
+
+
+def assert_rel(ours, ref, rtol: float, what: str, floor: float = 1e-12) -> None:
+    """``max |ours - ref| <= rtol * max(max |ref|, floor)``, recorded under the label ``what``."""
+    a, b = _np(ours), _np(ref)
+    assert a.shape == b.shape, f"{what}: shape {a.shape} vs {b.shape}"
+    err = record(what, rel_error(a, b, floor))
+    assert err <= rtol, f"{what}: relative error {err:.3e} > {rtol:.1e} (scale {np.abs(b).max() if b.size else 0:.3e})"
+
 
 def erd_path(rel: str) -> str:
-    import pinocchio  # noqa: F401  (cmeel prefix lives beside it)
-    import site
+    """Path of ``rel`` in example-robot-data's ``robots`` folder (the cmeel prefix beside Pinocchio).
 
+    Raises FileNotFoundError when example-robot-data is not installed: it is a test requirement
+    (requirements-test.txt), never skipped.
+    """
     for sp in site.getsitepackages() + [site.getusersitepackages()]:
         p = os.path.join(sp, "cmeel.prefix", "share", "example-robot-data", "robots", rel)
         if os.path.exists(p):
             return p
-    raise FileNotFoundError(rel)
+    raise FileNotFoundError(f"example-robot-data file {rel!r} not found under cmeel.prefix/share/example-robot-data/"
+                            "robots in site-packages: install the test requirements (pip install -r "
+                            "requirements-test.txt)")
 
 
 ROBOTS = {
@@ -29,8 +71,6 @@ ROBOTS = {
 
 def load_pair(name: str):
     """(torch_cmtm model, pinocchio model) for one of ROBOTS."""
-    import pinocchio as pin
-
     rel, fb = ROBOTS[name]
     path = erd_path(rel)
     m = tc.load_urdf(path, floating_base=fb)
@@ -40,8 +80,6 @@ def load_pair(name: str):
 
 def to_pin(model: "tc.Model", pm, q, qd=None, qdd=None):
     """Map our (q, qd, qdd) (numpy, 1 state) to Pinocchio's by joint name (quaternions for free joints)."""
-    import pinocchio as pin
-
     qp = pin.neutral(pm)
     vp = np.zeros(pm.nv)
     ap = np.zeros(pm.nv)
@@ -60,6 +98,9 @@ def to_pin(model: "tc.Model", pm, q, qd=None, qdd=None):
         elif jt == "spherical":
             quat = tc.so3.rotvec_to_quat(torch.as_tensor(q[s])).numpy()  # w x y z
             qp[iq:iq + 4] = [quat[1], quat[2], quat[3], quat[0]]
+        elif jt == "planar":  # ours [x, y, theta], Pinocchio's [x, y, cos, sin]; same velocity
+            x, y, th = q[s]
+            qp[iq:iq + 4] = [x, y, np.cos(th), np.sin(th)]
         elif j.nq == 2 and j.nv == 1:  # Pinocchio's unbounded revolute: (cos, sin)
             qp[iq:iq + 2] = [np.cos(q[s][0]), np.sin(q[s][0])]
         else:
@@ -77,14 +118,15 @@ def v_perm(model: "tc.Model", pm) -> np.ndarray:
     for name in model.joint_names:
         j = pm.joints[pm.getJointId(name)]
         P.extend(range(j.idx_v, j.idx_v + j.nv))
-    return np.asarray(P)
+    return np.asarray(P, dtype=np.int64)
 
 
 def random_state(model: "tc.Model", n: int, seed: int = 0, scale_v: float = 1.0, scale_a: float = 1.0):
     """``n`` random states (numpy float64): q (n, nq), qd, qdd (n, nv).
 
     Revolute/prismatic coordinates uniform in [-pi, pi] / [-0.5, 0.5] (inside URDF limits when they are
-    finite), free joints: position in [-1, 1]^3, rotation vector of angle < pi; spherical: angle < pi.
+    finite), free joints: position in [-1, 1]^3, rotation vector of angle < pi; spherical: angle < pi;
+    planar: (x, y) in [-1, 1]^2, theta in [-pi, pi].
     """
     rng = np.random.default_rng(seed)
     q = np.zeros((n, model.nq))
@@ -96,6 +138,9 @@ def random_state(model: "tc.Model", n: int, seed: int = 0, scale_v: float = 1.0,
             q[:, s.start + 3:s.stop] = _rand_rotvec(rng, n)
         elif jt == "spherical":
             q[:, s] = _rand_rotvec(rng, n)
+        elif jt == "planar":
+            q[:, s.start:s.start + 2] = rng.uniform(-1, 1, (n, 2))
+            q[:, s.start + 2] = rng.uniform(-np.pi, np.pi, n)
         else:
             span = np.pi if jt == "revolute" else 0.5
             a, b = max(lo[s.start], -span), min(hi[s.start], span)
@@ -114,8 +159,6 @@ def _rand_rotvec(rng, n):
 def pin_com_with_universe(pm, pd, qp, vp=None, ap=None):
     """Pinocchio CoM (position, velocity, acceleration) including the mass merged into the universe
     (``pm.inertias[0]``, e.g. a fixed base's root link), which ``pin.centerOfMass`` leaves out."""
-    import pinocchio as pin
-
     vp = np.zeros(pm.nv) if vp is None else vp
     ap = np.zeros(pm.nv) if ap is None else ap
     pin.centerOfMass(pm, pd, qp, vp, ap)
@@ -131,8 +174,6 @@ def pin_external_wrench(pm, pd):
     """F_ex in the world frame about the origin from a finished ``pin.rnea``: the wrench of every joint
     attached to the universe, mapped to the world (``liMi.act(f)``), plus the universe's own inertial
     force under gravity (the mass merged into it). Independent of our recursion."""
-    import pinocchio as pin
-
     F = np.zeros(6)
     for j in range(1, pm.njoints):
         if pm.parents[j] == 0:
@@ -143,5 +184,46 @@ def pin_external_wrench(pm, pd):
 
 
 def zmp_np(F: np.ndarray, h: float = 0.0) -> np.ndarray:
-    """DESIGN.md: ZMP on z = h from F_ex = [f; n] (world, about the origin)."""
+    """ZMP on z = h from F_ex = [f; n] (world, about the origin), as docs/conventions.md defines it."""
     return np.array([-(F[4] - h * F[0]) / F[2], (F[3] + h * F[1]) / F[2]])
+
+
+def rel_err(ours, ref) -> float:
+    """max |ours - ref| / max |ref| (0 for empty arrays; the scale floored at 1e-12)."""
+    ours = ours.detach().double().numpy() if isinstance(ours, torch.Tensor) else np.asarray(ours, dtype=np.float64)
+    ref = np.asarray(ref, dtype=np.float64)
+    if ref.size == 0:
+        return 0.0
+    return float(np.abs(ours - ref).max() / max(float(np.abs(ref).max()), 1e-12))
+
+
+def compare_with_pinocchio(model: "tc.Model", pm, n: int, seed: int):
+    """Max relative errors of ours against Pinocchio on ``n`` random states (``random_state``): joint
+    torques (``rnea``) and, for every link, the world pose and the LOCAL velocity and acceleration
+    (``forwardKinematics`` + ``getFrameVelocity/Acceleration``). Returns {quantity: error}."""
+    import pinocchio as pin
+
+    q, qd, qdd = random_state(model, n, seed=seed)
+    T = lambda x: torch.as_tensor(x, dtype=torch.float64)
+    tau = tc.inverse_dynamics(model, T(q), T(qd), T(qdd)).numpy()
+    fk = tc.forward_kinematics(model, T(q), T(qd), T(qdd))
+    P = v_perm(model, pm)
+    fids = [pm.getFrameId(name, pin.BODY) for name in model.link_names]
+    assert all(f < pm.nframes for f in fids), "a link has no Pinocchio BODY frame"
+    pd = pm.createData()
+    ref = {k: np.zeros((n,) + tuple(getattr(fk, k).shape[1:])) for k in ("R", "p", "v", "w", "dv", "dw")}
+    ref_tau = np.zeros((n, model.nv))
+    for i in range(n):
+        qp, vp, ap = to_pin(model, pm, q[i], qd[i], qdd[i])
+        ref_tau[i] = pin.rnea(pm, pd, qp, vp, ap)[P]
+        pin.forwardKinematics(pm, pd, qp, vp, ap)
+        pin.updateFramePlacements(pm, pd)
+        for li, f in enumerate(fids):
+            V = pin.getFrameVelocity(pm, pd, f, pin.LOCAL)
+            A = pin.getFrameAcceleration(pm, pd, f, pin.LOCAL)
+            ref["R"][i, li], ref["p"][i, li] = pd.oMf[f].rotation, pd.oMf[f].translation
+            ref["v"][i, li], ref["w"][i, li] = V.linear, V.angular
+            ref["dv"][i, li], ref["dw"][i, li] = A.linear, A.angular
+    errs = {"tau": rel_err(tau, ref_tau)}
+    errs.update({k: rel_err(getattr(fk, k).numpy(), ref[k]) for k in ref})
+    return errs

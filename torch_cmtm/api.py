@@ -10,7 +10,8 @@ from typing import Optional
 
 import torch
 
-from . import backend
+from . import _cpp, backend
+from ._compat import is_functorch_wrapped
 from .algorithms import dynamics as dyn
 from .algorithms.kinematics import body_states, link_states
 from .model import Model
@@ -33,10 +34,12 @@ class FKResult:
 
     @property
     def twist(self) -> torch.Tensor:
+        """The body twist ``[v; w]`` (..., L, 6) of every link, in the link frame."""
         return torch.cat((self.v, self.w), -1)
 
     @property
     def acc(self) -> torch.Tensor:
+        """The body acceleration ``[dv; dw]`` (..., L, 6), the time derivative of :attr:`twist` (link frame)."""
         return torch.cat((self.dv, self.dw), -1)
 
     @property
@@ -66,6 +69,10 @@ def inverse_dynamics(model: Model, q, qd, qdd, gravity=None, f_ext=None) -> torc
     force balance, ``f_b = M dv - [v .]^T M v - fext_b`` (Eq. 18). A ``(nb, 6)`` tensor is shared by the
     batch.
     """
+    if gravity is None and f_ext is None and not torch.compiler.is_compiling():
+        tau = _cpp.rnea_fast(model, q, qd, qdd)  # the common call, validated in one pass (None otherwise)
+        if tau is not None:
+            return tau
     m, q, qd, qdd = check_state(model, "inverse_dynamics", q, qd, qdd, need=("q", "qd", "qdd"))
     fe = check_f_ext(m, "inverse_dynamics", f_ext, q)
     return backend.rnea(m, q, qd, qdd, gravity_acc(m, gravity, q), fe)
@@ -92,8 +99,9 @@ def external_wrench(model: Model, q, qd, qdd, gravity=None, f_ext=None) -> torch
 
 
 def zmp(model: Model, q, qd, qdd, plane_height: float = 0.0, gravity=None, f_ext=None) -> torch.Tensor:
-    """Zero-moment point (..., 2) on the plane ``z = plane_height`` (Eq. 40 generalised to that plane) of
-    :func:`external_wrench` (``f_ext`` as in :func:`inverse_dynamics`)."""
+    """Zero-moment point (..., 2) on the plane ``z = plane_height`` (Eq. 40 generalised; the formula is on
+    the conventions page, docs/conventions.md) of :func:`external_wrench` (``f_ext`` as in
+    :func:`inverse_dynamics`)."""
     m, q, qd, qdd = check_state(model, "zmp", q, qd, qdd, need=("q", "qd", "qdd"))
     fe = check_f_ext(m, "zmp", f_ext, q)
     F = backend.external_wrench(m, q, qd, qdd, gravity_acc(m, gravity, q), fe)
@@ -183,7 +191,7 @@ def _vec3(fn: str, name: str, x, like: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"{fn}: {name} is on {t.device} but q is on {like.device}")
     if t.dim() == 0 or t.shape[-1] != 3:
         raise ValueError(f"{fn}: {name} has shape {tuple(t.shape)}, expected (..., 3)")
-    if not torch._C._functorch.is_functorch_wrapped_tensor(t) and not bool(torch.isfinite(t).all()):
+    if not is_functorch_wrapped(t) and not bool(torch.isfinite(t).all()):
         raise ValueError(f"{fn}: {name} contains non-finite values (NaN or inf)")
     try:
         return torch.broadcast_tensors(t, like)[0]

@@ -1,11 +1,17 @@
-"""``torch.autograd.Function``s whose backward applies the analytic Jacobians (no graph through the recursions).
+"""``torch.autograd.Function`` subclasses whose backward applies the analytic Jacobians (no graph through the recursions).
 
 Two Functions cover every public quantity:
   - :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
     anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
+    :class:`LinkKinematicsFn` is its fused form for link frames on the C++ path (forward kinematics);
   - :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
+
+These Functions are the one autograd path of the library: eager autograd, ``torch.func`` and
+``torch.compile`` (which traces them, and the C++ custom operators inside through their fake
+implementations) all go through them.
+
 Backward passes are the O(n) VJPs of :mod:`torch_cmtm.algorithms.derivatives`, in the tangent coordinates
-of DESIGN.md, then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
+of the conventions page (docs/conventions.md), then mapped to the coordinates the user passed (:func:`tangent_to_coordinate_grad`).
 Both support ``torch.func`` (``setup_context`` + ``generate_vmap_rule``) so ``jacrev``/``vmap`` work.
 Double backward (Hessians) is not supported and raises.
 """
@@ -14,13 +20,17 @@ from __future__ import annotations
 import torch
 
 from . import so3
+from ._compat import in_functorch_transform, is_functorch_wrapped
 from .algorithms import derivatives as der
 from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
-from .model import FREE, SPHERICAL, Model
+from .model import FREE, PLANAR, SPHERICAL, Model
 
-__all__ = ["KinematicsFn", "DynamicsFn", "ForwardDynamicsFn", "MassMatrixFn", "MassMatrixInverseFn",
-           "tangent_to_coordinate_grad", "coordinate_jacobian"]
+__all__ = ["KinematicsFn", "LinkKinematicsFn", "DynamicsFn", "ForwardDynamicsFn", "MassMatrixFn",
+           "MassMatrixInverseFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
+
+
+_MAPPED = (SPHERICAL, FREE, PLANAR)  # joints whose coordinates are not their local tangent
 
 
 def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -28,8 +38,10 @@ def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -
 
     Spherical: ``d alpha = Jr(r) dr`` so ``g_r = Jr^T g``. Free ``[p, r]``: ``d alpha_lin = exp(r)^T dp``
     (the world position moves the body along ``R``), so ``g_p = exp(r) g_lin`` and ``g_r = Jr^T g_ang``.
+    Planar ``[x, y, theta]``: the local in-plane tangent is ``R2(theta)^T (dx, dy)``, so
+    ``g_xy = R2(theta) g_lin`` and ``g_theta = g_ang``. The C++ twin is csrc/vjp.cpp::coordinate_grad_kernel.
     """
-    if not any(t in (SPHERICAL, FREE) for t in model.jtype):
+    if not any(t in _MAPPED for t in model.jtype):
         return g
     from . import backend
     if backend._cpp_der_ok(q, g) and hasattr(backend._cppd, "coordinate_grad") and not g.requires_grad:
@@ -37,12 +49,16 @@ def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -
     parts, last = [], 0
     for b in range(model.nb):
         t, s, n = model.jtype[b], model.q_start[b], model.nqj[b]
-        if t not in (SPHERICAL, FREE):
+        if t not in _MAPPED:
             continue
         parts.append(g[..., last:s])
         if t == SPHERICAL:
             r = q[..., s:s + 3]
             parts.append((so3.right_jacobian(r).transpose(-1, -2) @ g[..., s:s + 3, None])[..., 0])
+        elif t == PLANAR:
+            c, sn = torch.cos(q[..., s + 2]), torch.sin(q[..., s + 2])
+            g0, g1 = g[..., s], g[..., s + 1]
+            parts.append(torch.stack((c * g0 - sn * g1, sn * g0 + c * g1, g[..., s + 2]), -1))
         else:
             r = q[..., s + 3:s + 6]
             parts.append((so3.exp(r) @ g[..., s:s + 3, None])[..., 0])
@@ -55,7 +71,7 @@ def tangent_to_coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -
 
 
 def coordinate_jacobian(model: Model, q: torch.Tensor) -> torch.Tensor:
-    """``d(tangent)/d(q)`` (..., nv, nq): block diagonal, identity except spherical/free joints."""
+    """``d(tangent)/d(q)`` (..., nv, nq): block diagonal, identity except spherical/free/planar joints."""
     eye = torch.eye(model.nv, dtype=q.dtype, device=q.device).expand(q.shape[:-1] + (model.nv, model.nv))
     # row i of C is the cotangent map applied to the unit covector e_i: e_i^T C
     return tangent_to_coordinate_grad(model, q.unsqueeze(-2).expand(eye.shape[:-1] + (model.nq,)), eye)
@@ -69,9 +85,9 @@ def _forward_impl():
 def _check_no_double_backward(*grads):
     """``create_graph=True`` runs backward with grad mode on: the result would miss the dependence of the
     saved forward states on the inputs, so refuse (torch.func transforms pass wrapped grads and are fine)."""
-    if not torch.is_grad_enabled() or torch._C._functorch.peek_interpreter_stack() is not None:
+    if torch.compiler.is_compiling() or not torch.is_grad_enabled() or in_functorch_transform():
         return
-    if any(t is not None and torch._C._functorch.is_functorch_wrapped_tensor(t) for t in grads):
+    if any(t is not None and is_functorch_wrapped(t) for t in grads):
         return
     if any(t is not None for t in grads):
         raise RuntimeError("torch_cmtm: double backward (Hessians) through the analytic Jacobians is not "
@@ -85,11 +101,13 @@ class KinematicsFn(torch.autograd.Function):
 
     @staticmethod
     def forward(q, qd, qdd, model, base_acc):
+        """The body states of one forward pass, as the tuple of :class:`~torch_cmtm.algorithms.kinematics.BodyStates`."""
         bs = _forward_impl().forward_states(model, q, qd, qdd, base_acc, with_forces=False)[0]
         return tuple(bs)
 
     @staticmethod
     def setup_context(ctx, inputs, output):
+        """Save ``q``, ``qd`` and the states; the relative poses and the intermediates are not differentiable."""
         q, qd, qdd, model, base_acc = inputs
         ctx.model = model
         ctx.set_materialize_grads(False)  # unused outputs get no zero-filled grads
@@ -98,6 +116,7 @@ class KinematicsFn(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gR, gp, gRr, gpr, gv, ga, gvp, gap):
+        """The VJP of the body poses, twists and accelerations (``fk_vjp``), mapped to the coordinates passed."""
         _check_no_double_backward(gR, gp, gv, ga)
         q, qd, *saved = ctx.saved_tensors
         bs = BodyStates(*saved)
@@ -105,6 +124,40 @@ class KinematicsFn(torch.autograd.Function):
         z = lambda g, like: torch.zeros_like(like) if g is None else g
         gq, gqd, gqdd = _forward_impl().fk_vjp(m, bs, qd, z(gR, bs.R), z(gp, bs.p), z(gv, bs.v), z(ga, bs.a))
         return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None
+
+
+class LinkKinematicsFn(torch.autograd.Function):
+    """(q, qd, qdd) -> link (R, p, v, a) with zero base acceleration, by the C++ kernels only: the forward is
+    the fused link kernel, the backward the link VJP kernel recomputing the forward pass per sample
+    (nothing but the inputs is saved). ``backend.link_kinematics`` takes it where the C++ path applies."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, qd, qdd, model):
+        """Link ``(R, p, v, a)`` in ``model.link_names`` order by the fused C++ link kernel."""
+        return _forward_impl()._cpp.link_kinematics(model, q, qd, qdd)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        """Save only the inputs: the backward recomputes the forward pass per sample."""
+        q, qd, qdd, model = inputs
+        ctx.model = model
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(q, qd, qdd)
+
+    @staticmethod
+    def backward(ctx, gR, gp, gv, ga):
+        """The VJP of the link states (the C++ ``link_vjp``), mapped to the coordinates passed."""
+        _check_no_double_backward(gR, gp, gv, ga)
+        q, qd, qdd = ctx.saved_tensors
+        m = ctx.model
+        L = len(m.link_names)
+        batch = q.shape[:-1]
+        z = lambda g, *inner: q.new_zeros(batch + inner) if g is None else g
+        gq, gqd, gqdd = _forward_impl()._cppd.link_vjp(m, q, qd, qdd, z(gR, L, 3, 3), z(gp, L, 3), z(gv, L, 6),
+                                                       z(ga, L, 6))
+        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None
 
 
 class DynamicsFn(torch.autograd.Function):
@@ -122,6 +175,7 @@ class DynamicsFn(torch.autograd.Function):
 
     @staticmethod
     def forward(q, qd, qdd, model, base_acc, which, f_ext=None):
+        """``(tau, F_ex)``, followed by the saved states when the forward ran on the torch reference."""
         impl = _forward_impl()
         if impl.fused_dynamics_ok(q, qd, qdd, f_ext):
             tau = impl._cpp.rnea(model, q, qd, qdd, base_acc, f_ext) if which != "wrench" else q.new_empty(0)
@@ -135,6 +189,7 @@ class DynamicsFn(torch.autograd.Function):
 
     @staticmethod
     def setup_context(ctx, inputs, output):
+        """Save the inputs (and the states of a torch-reference forward); only tau and F_ex are differentiable."""
         q, qd, qdd, model, base_acc, which = inputs[:6]
         f_ext = inputs[6] if len(inputs) > 6 else None
         ctx.model = model
@@ -143,11 +198,16 @@ class DynamicsFn(torch.autograd.Function):
         ctx.set_materialize_grads(False)  # the saved intermediates never get (zero-filled) grads
         ctx.mark_non_differentiable(*output[2:])
         ctx.recompute = len(output) == 2
+        ctx.which = which
         ctx.save_for_backward(q, qd, qdd, base_acc, f_ext, *output[2:])
 
     @staticmethod
     def backward(ctx, g_tau, g_F, *unused):
+        """The VJP of ``(tau, F_ex)`` (``dynamics_vjp``, or the recomputing C++ ``rnea_vjp``) in the coordinates passed."""
         _check_no_double_backward(g_tau, g_F)
+        # an output the caller did not ask for is empty; torch.compile may hand it a (zero) grad all the same
+        g_tau = None if ctx.which == "wrench" else g_tau
+        g_F = None if ctx.which == "tau" else g_F
         q, qd, qdd, base_acc, f_ext, *saved = ctx.saved_tensors
         pad = (None,) * (ctx.n_inputs - 3)
         if g_tau is None and g_F is None:

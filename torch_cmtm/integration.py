@@ -21,14 +21,11 @@ from typing import Tuple
 import torch
 
 from . import backend, so3
-from .model import FREE, PRISMATIC, REVOLUTE, SPHERICAL, Model
+from .model import FREE, PLANAR, PRISMATIC, REVOLUTE, SPHERICAL, Model
 from .spatial import cross_motion
 from .validation import check_f_ext, check_state, gravity_acc
 
 __all__ = ["integrate", "difference", "semi_implicit_euler_step", "rk4_step", "rollout"]
-
-PLANAR = 5  # joint type id of a planar joint (nq = nv = 3), when the model supports it
-
 
 def _left_jacobian(phi: torch.Tensor) -> torch.Tensor:
     """``Jl(phi) = E + b [phi x] + c [phi x]^2`` (= ``Jr(-phi)``): the translation of the SE(3) exponential."""
@@ -90,10 +87,12 @@ def _joint_difference(t: int, q0: torch.Tensor, q1: torch.Tensor) -> torch.Tenso
 def _joint_groups(model: Model):
     """Joints grouped by type: ``[(jtype, idx (k, n))]`` with the coordinate indices of the k joints of
     that type (revolute and prismatic together, as one "vector" group), and the permutation that puts
-    the concatenated groups back in q order. Cached on the model (q and v share the layout: nq_j = nv_j)."""
-    cached = model.__dict__.get("_integration_groups")
-    if cached is not None:
-        return cached
+    the concatenated groups back in q order. Cached on the model (it depends on the structure only; q and v
+    share the layout: nq_j = nv_j)."""
+    return model._cached("integration_groups", (), lambda: _build_joint_groups(model))
+
+
+def _build_joint_groups(model: Model):
     groups = {}
     for j in range(model.nb):
         n, t = model.nqj[j], model.jtype[j]
@@ -110,8 +109,7 @@ def _joint_groups(model: Model):
         order.extend(idx.reshape(-1).tolist())
     inv = torch.empty(len(order), dtype=torch.long)
     inv[torch.tensor(order, dtype=torch.long)] = torch.arange(len(order))
-    model._integration_groups = (out, None if order == sorted(order) else inv)  # None: already in q order
-    return model._integration_groups
+    return out, (None if order == sorted(order) else inv)  # None: already in q order
 
 
 def _per_joint(model: Model, fn, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -42,20 +42,19 @@ def pivot_thresholds(model: Model) -> torch.Tensor:
     ``S_b = sum over the subtree of b of |M_c|`` (entrywise, each body about its own origin: a
     configuration-independent bound on the size of what the pivots are computed from), and the threshold
     of column ``k`` of ``K_b`` is ``PIVOT_RTOL * eps * |k|^T S_b |k|``: zero for a joint that moves no
-    inertia at all. Cached on the model.
+    inertia at all. Cached on the model (:meth:`Model._cached`, rebuilt when ``M`` or ``axis`` changes).
     """
-    cached = model.__dict__.get("_aba_pivot_min")
-    if cached is not None and cached[0] is model.M:
-        return cached[1]
-    S = list(model.M.abs().unbind(0))
+    return model._cached("aba_pivot_min", ("M", "axis"), lambda: _pivot_thresholds(model))
+
+
+def _pivot_thresholds(model: Model) -> torch.Tensor:
+    S = list(model.M.detach().abs().unbind(0))
     for b in range(model.nb - 1, 0, -1):
         if model.parent[b] >= 0:
             S[model.parent[b]] = S[model.parent[b]] + S[b]
     eps = torch.finfo(model.M.dtype).eps
     parts = [((model.K[b].abs().T @ S[b]) * model.K[b].abs().T).sum(-1) for b in range(model.nb) if model.nqj[b]]
-    thr = PIVOT_RTOL * eps * (torch.cat(parts) if parts else model.M.new_zeros(0))
-    model._aba_pivot_min = (model.M, thr)
-    return thr
+    return PIVOT_RTOL * eps * (torch.cat(parts) if parts else model.M.new_zeros(0))
 
 
 def ldl(D: torch.Tensor, pivot_min: torch.Tensor):
