@@ -81,3 +81,50 @@ def test_compiled_kernels_are_the_custom_ops(talos):
     for op in ("torch_cmtm.rnea", "torch_cmtm.rnea_vjp", "torch_cmtm.external_wrench",
                "torch_cmtm.link_kinematics", "torch_cmtm.link_vjp"):
         assert any(s.startswith(op + ".") for s in seen), (op, sorted(set(seen)))
+
+
+def _fd_loss(m):
+    def f(q, qd, tau, f_ext):
+        qdd = tc.forward_dynamics(m, q, qd, tau, f_ext=f_ext)
+        return (qdd ** 2).sum() + (tc.inverse_dynamics(m, q, qd, qdd, f_ext=f_ext) ** 2).sum()
+    return f
+
+
+def _fd_grads(f, *xs):
+    xs = [t.clone().requires_grad_(True) for t in xs]
+    loss = f(*xs)
+    loss.backward()
+    return [loss.detach()] + [x.grad for x in xs]
+
+
+@pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
+def test_forward_dynamics_fullgraph(talos, backend):
+    """forward_dynamics (ABA forward, M^-1 solve + inverse-dynamics VJP backward) and inverse_dynamics with
+    external wrenches compile to one graph of the C++ operators and give the eager values and gradients."""
+    m, q, qd, qdd = talos
+    gen = torch.Generator().manual_seed(5)
+    f_ext = torch.randn(q.shape[0], m.nb, 6, generator=gen, dtype=q.dtype)
+    tau = tc.inverse_dynamics(m, q, qd, qdd)
+    torch._dynamo.reset()
+    f = _fd_loss(m)
+    xs = [t.clone().requires_grad_(True) for t in (q, qd, tau, f_ext)]
+    ex = torch._dynamo.explain(f)(*xs)
+    assert ex.graph_break_count == 0 and ex.graph_count == 1, ex.break_reasons
+    torch._dynamo.reset()
+    seen = []
+
+    def recording(gm, inputs):
+        from torch._functorch.aot_autograd import aot_module_simplified, make_boxed_func
+
+        def record(g, _):
+            seen.extend(str(n.target) for n in g.graph.nodes if n.op == "call_function")
+            return make_boxed_func(g)
+        return aot_module_simplified(gm, inputs, fw_compiler=record, bw_compiler=record)
+
+    cf = torch.compile(f, fullgraph=True, backend=recording if backend == "aot_eager" else backend)
+    got, want = _fd_grads(cf, q, qd, tau, f_ext), _fd_grads(f, q, qd, tau, f_ext)
+    for a, b in zip(got, want):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12), float((a - b).abs().max())
+    if backend == "aot_eager":
+        for op in ("torch_cmtm.aba", "torch_cmtm.aba_solve", "torch_cmtm.rnea_vjp", "torch_cmtm.rnea"):
+            assert any(s.startswith(op + ".") for s in seen), (op, sorted(set(seen)))

@@ -44,7 +44,7 @@ def test_every_kernel_is_a_custom_operator():
     """One binding mechanism: the kernels are torch.ops.torch_cmtm.* with schemas, the module has none."""
     for name in ("rnea", "external_wrench", "forward", "link_kinematics", "mass_matrix", "check_model",
                  "rnea_vjp", "link_vjp", "fk_vjp", "dynamics_vjp", "coordinate_grad", "rnea_jacobians",
-                 "dynamics_jacobians", "state_jacobians"):
+                 "dynamics_jacobians", "state_jacobians", "aba", "aba_solve", "aba_jacobians", "mass_matrix_solve"):
         op = getattr(torch.ops.torch_cmtm, name)
         assert op.default._schema.name == f"torch_cmtm::{name}"
     assert not [k for k in vars(_cpp._C) if not k.startswith("__")]
@@ -66,7 +66,8 @@ def test_builds_agree():
             "m = tc.load_urdf(sys.argv[2], floating_base=True); q, qd, qdd = torch.load(sys.argv[3]); "
             "x = q.clone().requires_grad_(); (tc.inverse_dynamics(m, x, qd, qdd) ** 2).sum().backward(); "
             "torch.save((_cpp.variant(), tc.inverse_dynamics(m, q, qd, qdd), x.grad, tc.mass_matrix(m, q), "
-            "tc.forward_kinematics(m, q, qd, qdd).dv, tc.inverse_dynamics_jacobians(m, q, qd, qdd)[0]), sys.argv[1])")
+            "tc.forward_kinematics(m, q, qd, qdd).dv, tc.inverse_dynamics_jacobians(m, q, qd, qdd)[0], "
+            "tc.forward_dynamics(m, q, qd, qdd * 10)), sys.argv[1])")
     import tempfile
     with tempfile.TemporaryDirectory() as d:
         inputs = os.path.join(d, "states.pt")
@@ -596,3 +597,249 @@ def test_forward_kinematics_gradient_through_the_link_kernels():
     assert type(fk.p.grad_fn).__name__.startswith("LinkKinematicsFn")
     f = lambda a, b, c: tuple(tc.forward_kinematics(m, a, b, c))
     assert torch.autograd.gradcheck(f, xs, eps=1e-6, atol=1e-7, rtol=1e-6)
+
+
+# ---- forward dynamics and external wrenches on the lanes ---------------------------------------------
+
+def lane_width(dtype) -> int:
+    """Samples per SIMD step of the loaded build (csrc/lanes.h)."""
+    return {"avx512": 64, "avx2": 32}.get(_cpp.variant(), 0) // torch.empty((), dtype=dtype).element_size() or 1
+
+
+def fd_batches(dtype):
+    W = lane_width(dtype)
+    return sorted({0, 1, 3, max(W - 1, 0), W, W + 1, 2 * W + 1})
+
+
+def fd_inputs(m, N, dtype, seed):
+    """A state, joint forces tau, body wrenches f_ext and cotangents for the forward-dynamics kernels."""
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.randn((N,) + s, generator=g, dtype=torch.float64).to(dtype)
+    q, qd, tau = r(m.nq) * 0.7, r(m.nv), r(m.nv) * 5
+    ba = torch.tensor([0.0, 0.0, 9.81, 0.0, 0.0, 0.0], dtype=dtype) + r(6) * 0.1
+    return dict(q=q, qd=qd, tau=tau, ba=ba, fe=r(m.nb, 6), x=r(m.nv), gt=r(m.nv), gF=r(6), qdd=r(m.nv))
+
+
+def fd_kernels(m, x):
+    """Every lane kernel that forward dynamics and external wrenches add, on one input set (N, ...)."""
+    from torch_cmtm import _cpp_derivatives as cd
+    from torch_cmtm.algorithms import forward_dynamics as fd
+
+    thr = fd.pivot_thresholds(m)
+    qdd, singular, fac = cd.aba(m, x["q"], x["qd"], x["tau"], x["ba"], thr, x["fe"], True)
+    qdd0, _, fac0 = cd.aba(m, x["q"], x["qd"], x["tau"], x["ba"], thr, x["fe"], False)
+    assert fac0 is None and torch.equal(qdd, qdd0) and not bool(singular.any())
+    J, singular = cd.aba_jacobians(m, x["q"], x["qd"], x["tau"], x["ba"], thr, x["fe"])
+    assert not bool(singular.any())
+    vjp = cd.rnea_vjp(m, x["q"], x["qd"], x["qdd"], x["ba"], x["gt"], x["gF"], x["fe"])
+    return dict(qdd=qdd, solve=cd.aba_solve(m, fac, x["x"]), J=J,
+                tau=_cpp.rnea(m, x["q"], x["qd"], x["qdd"], x["ba"], x["fe"]),
+                F=_cpp.external_wrench(m, x["q"], x["qd"], x["qdd"], x["ba"], x["fe"]),
+                rnea_vjp=vjp, jac=cd.rnea_jacobians(m, x["q"], x["qd"], x["qdd"], x["ba"], x["fe"]), fac=(fac,))
+
+
+def fd_reference(m, x):
+    """The same from the pure-torch reference (autograd for the VJPs); for the solutions of M X = B (qdd,
+    M^-1 x, the forward-dynamics Jacobians) the reference's M = dtau/dqdd and right-hand sides."""
+    from torch_cmtm.algorithms import derivatives as der
+    from torch_cmtm.algorithms import forward_dynamics as fd
+
+    q, qd, tau, ba, fe = x["q"], x["qd"], x["tau"], x["ba"], x["fe"]
+    qdd, _ = fd.aba(m, q, qd, tau, ba, fe)
+    bs = kin.body_states(m, q, qd, qdd, ba)
+    dtau = der.dynamics_jacobians(m, bs, dyn.body_forces(m, bs, fe), qd)[0]  # at the reference's qdd
+    ins = [t.clone().requires_grad_(True) for t in (q, qd, x["qdd"], fe)]
+    bs = kin.body_states(m, *ins[:3], ba)
+    fj = dyn.body_forces(m, bs, ins[3]).fj
+    tau_e, F_e = dyn.torques_from(m, fj), dyn.external_wrench_from(m, bs, fj)
+    gs = torch.autograd.grad((tau_e * x["gt"]).sum() + (F_e * x["gF"]).sum(), ins, allow_unused=True)
+    gs = [torch.zeros_like(t) if y is None else y for t, y in zip(ins, gs)]
+    from torch_cmtm.autograd import coordinate_jacobian
+    C = coordinate_jacobian(m, q)  # the kernels' q cotangent is in the tangent: g_q = C^T g_tangent
+    g_tan = torch.linalg.solve(C.transpose(-1, -2), gs[0][..., None])[..., 0] if m.nv else gs[0]
+    bs = kin.body_states(m, q, qd, x["qdd"], ba)
+    b = dyn.torques_from(m, dyn.body_forces(m, kin.body_states(m, q, qd, torch.zeros_like(qd), ba), fe).fj)
+    return dict(solutions=(dtau[..., 2, :, :], dtau[..., :2, :, :], tau - b, x["x"]), tau=tau_e.detach(),
+                F=F_e.detach(),
+                rnea_vjp=(g_tan,) + tuple(gs[1:]),
+                jac=der.dynamics_jacobians(m, bs, dyn.body_forces(m, bs, fe), qd))
+
+
+def _norm(X):
+    """Infinity norm of each matrix (..., n, k) (max row sum), or of each vector (..., n) (max entry)."""
+    if X.dim() >= 2 and X.shape[-1] == 0:
+        return X.new_zeros(X.shape[:-1] if X.dim() == 1 else X.shape[:-2])
+    return X.abs().sum(-1).amax(-1) if X.dim() >= 3 else X.abs().amax(-1)
+
+
+def assert_solves(what, M, X, B, tol):
+    """X solves M X = B: its normwise backward error |M X - B| / (|M| |X| + |B|) (infinity norms) is at
+    most tol. The entries of a solution move by cond(M) eps with any rounding (Talos: cond(M) ~1e5), so two
+    correct solvers differ there by far more than their backward errors, which stay at nv eps."""
+    vec = X.dim() == M.dim() - 1
+    MX = (M @ X[..., None])[..., 0] if vec else M @ X
+    if X.numel() == 0:
+        return
+    nM = M.abs().sum(-1).amax(-1)
+    err = _norm(MX - B) / (nM * _norm(X) + _norm(B) + 1e-300)
+    worst = float(err.max())
+    record(f"C++ {what} backward error [{str(M.dtype).split('.')[-1]}]", worst)
+    assert worst <= tol, f"{what}: backward error {worst:.3g} > {tol:.1g}"
+
+
+def assert_fd_solutions(got, ref, tol):
+    """qdd (M qdd = tau - b(q, qd) with the external wrenches), M^-1 x and the three blocks of the
+    forward-dynamics Jacobians J = [-M^-1 dtau_dq, -M^-1 dtau_dqd, M^-1], each by its backward error
+    against the reference's M and right-hand sides."""
+    M, dtau, rhs_qdd, x = ref
+    assert_solves("qdd", M, got["qdd"], rhs_qdd, tol)
+    assert_solves("M^-1 x", M, got["solve"], x, tol)
+    eye = torch.eye(M.shape[-1], dtype=M.dtype).expand(M.shape)
+    for k, B in enumerate((-dtau[..., 0, :, :], -dtau[..., 1, :, :], eye)):
+        assert_solves(f"J[{k}]", M, got["J"][..., k, :, :], B, tol)
+
+
+def nv0_model():
+    """One free-standing rigid body welded to the world (nv = 0) with a fixed child: nb = 1."""
+    b = tc.ModelBuilder(name="welded")
+    b.add_link("a", mass=1.0, com=(0.0, 0.0, 0.1), inertia=np.eye(3) * 0.01)
+    b.add_link("b", mass=0.5, com=(0.1, 0.0, 0.0), inertia=np.eye(3) * 0.002)
+    b.add_joint("ab", "fixed", "a", "b", xyz=(0.0, 0.2, 0.3))
+    return b.build()
+
+
+def fd_model(name, dtype):
+    return nv0_model().to(dtype=dtype) if name == "nv0" else get_model(name, dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("name", ["talos", "sph", "nv0"])
+def test_fd_lanes_every_batch(name, dtype):
+    """aba, aba_solve, aba_jacobians and the f_ext paths of rnea, external_wrench, rnea_vjp, rnea_jacobians
+    against the torch reference for batch sizes 0, 1, 3, W-1, W, W+1, 2W+1 (W: lanes of the loaded build);
+    the every-joint-type model has a planar joint, nv0 has no moving joint."""
+    m = fd_model(name, dtype)
+    tol = 1e-13 if dtype == torch.float64 else 3e-5
+    for N in fd_batches(dtype):
+        x = fd_inputs(m, N, dtype, seed=100 + N)
+        got, want = fd_kernels(m, x), fd_reference(m, x)
+        assert_fd_solutions(got, want.pop("solutions"), tol)
+        for k in ("qdd", "solve", "J", "fac"):
+            del got[k]
+        compare(got, want, tol)
+
+
+def test_fd_lanes_equal_the_scalar_path():
+    """A sample computed in a block of lanes equals the same sample computed alone (the one-sample path)."""
+    m = get_model("sph")
+    W = lane_width(torch.float64)
+    N = 2 * W + 1
+    x = fd_inputs(m, N, torch.float64, seed=17)
+    full = fd_kernels(m, x)
+    ref = fd_reference(m, x)["solutions"]
+    for i in sorted({0, W - 1, W, N - 1}):
+        one = fd_kernels(m, {k: (v[i:i + 1] if v.dim() > 1 else v) for k, v in x.items()})
+        # the solves (qdd, M^-1 x, J): both backward-stable for the same M (entries differ by cond(M) eps)
+        sample = tuple(r[i:i + 1] for r in ref)
+        for got in (one, {k: v[i:i + 1] for k, v in full.items() if k in ("qdd", "solve", "J")}):
+            assert_fd_solutions(got, sample, 1e-13)
+        for k in one:
+            if k in ("qdd", "solve", "J", "fac"):
+                continue
+            xs = one[k] if isinstance(one[k], tuple) else (one[k],)
+            ys = full[k] if isinstance(full[k], tuple) else (full[k],)
+            for a, b in zip(xs, ys):
+                if b.numel():
+                    assert_close(a, b[i:i + 1], 1e-13, k)
+
+
+def test_fd_lanes_threads_bitwise():
+    """1 and 2 threads give bitwise equal results for every forward-dynamics lane kernel."""
+    m = get_model("talos")
+    N = 4 * lane_width(torch.float64) + 3
+    x = fd_inputs(m, N, torch.float64, seed=18)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = fd_kernels(m, x)
+        torch.set_num_threads(2)
+        two = fd_kernels(m, x)
+    finally:
+        torch.set_num_threads(old)
+    for k in one:
+        xs = one[k] if isinstance(one[k], tuple) else (one[k],)
+        ys = two[k] if isinstance(two[k], tuple) else (two[k],)
+        for a, b in zip(xs, ys):
+            assert torch.equal(a, b), k
+
+
+def test_fd_lanes_singular_flag_is_per_lane():
+    """A massless leaf in one lane of a block flags its joint and leaves the other lanes' qdd intact (the
+    pivot is inverted as zero in that lane only): the other samples equal a batch without the bad one."""
+    from torch_cmtm import _cpp_derivatives as cd
+    from torch_cmtm.algorithms import forward_dynamics as fd
+
+    b = tc.ModelBuilder(name="leaf")
+    b.add_link("base")
+    b.add_link("l1", mass=1.0, com=(0.1, 0, 0), inertia=np.eye(3) * 0.01)
+    b.add_link("l2", mass=0.0, com=(0, 0, 0), inertia=np.zeros((3, 3)))
+    b.add_joint("j1", "revolute", "base", "l1", axis=(0, 0, 1))
+    b.add_joint("j2", "revolute", "l1", "l2", xyz=(0.2, 0, 0), axis=(0, 1, 0))
+    m = b.build()
+    W = lane_width(torch.float64)
+    N = 2 * W + 1
+    x = fd_inputs(m, N, torch.float64, seed=19)
+    qdd, singular, _ = cd.aba(m, x["q"], x["qd"], x["tau"], x["ba"], fd.pivot_thresholds(m), None, False)
+    assert singular.tolist() == [False, False, True]
+    ref, _ = fd.aba(m, x["q"], x["qd"], x["tau"], x["ba"])
+    assert_close(qdd, ref, 1e-13, "qdd with a singular leaf")
+    assert torch.isfinite(qdd).all()
+
+
+def test_fd_kernel_checks():
+    """The forward-dynamics operators validate on their own: shapes, nb, and non-finite inputs (ValueError)."""
+    from torch_cmtm.algorithms import forward_dynamics as fd
+
+    m = get_model("sph")
+    ints, reals = _cpp.packed(m)
+    C = torch.ops.torch_cmtm
+    x = fd_inputs(m, 5, torch.float64, seed=20)
+    q, qd, tau, ba, fe = x["q"], x["qd"], x["tau"], x["ba"], x["fe"]
+    thr = fd.pivot_thresholds(m)
+    qdd, _, fac = C.aba(ints, reals, q, qd, tau, ba, thr, m.nb, fe, True)
+    one = C.aba(ints, reals, q[2], qd[2], tau[2], ba[2], thr, m.nb, fe[2])[0]  # one state (nv,)
+    assert one.shape == (m.nv,) and torch.equal(one, qdd[2]) if lane_width(torch.float64) == 1 else True
+    tau1 = C.rnea(ints, reals, q[2], qd[2], qdd[2], ba[2], fe[2])
+    assert tau1.shape == (m.nv,)
+    with pytest.raises(RuntimeError, match="bodies"):
+        C.aba(ints, reals, q, qd, tau, ba, thr, m.nb + 1)
+    with pytest.raises(RuntimeError, match="f_ext has shape"):
+        C.aba(ints, reals, q, qd, tau, ba, thr, m.nb, fe[:, :-1])
+    with pytest.raises(RuntimeError, match="f_ext has shape"):
+        C.rnea(ints, reals, q[2], qd[2], qdd[2], ba[2], fe)
+    with pytest.raises(RuntimeError, match="f_ext has dtype"):
+        C.rnea(ints, reals, q, qd, qdd, ba, fe.float())
+    with pytest.raises(RuntimeError, match="pivot_min"):
+        C.aba_jacobians(ints, reals, q, qd, tau, ba, thr[:-1], m.nb)
+    with pytest.raises(RuntimeError, match="factors"):
+        C.aba_solve(ints, reals, fac[:, :-1], x["x"])
+    for name in ("q", "qd", "tau", "fe"):
+        y = {k: v.clone() for k, v in x.items()}
+        y[name].view(-1)[7] = float("nan") if name != "qd" else float("inf")
+        with pytest.raises(ValueError, match="non-finite"):
+            C.aba(ints, reals, y["q"], y["qd"], y["tau"], ba, thr, m.nb, y["fe"])
+        with pytest.raises(ValueError, match="non-finite"):
+            C.aba_jacobians(ints, reals, y["q"], y["qd"], y["tau"], ba, thr, m.nb, y["fe"])
+    y = x["fe"].clone()
+    y[1, 2, 3] = float("nan")
+    for op in (C.rnea, C.external_wrench):
+        with pytest.raises(ValueError, match="non-finite"):
+            op(ints, reals, q, qd, qdd, ba, y)
+    with pytest.raises(ValueError, match="non-finite"):
+        C.rnea_vjp(ints, reals, q, qd, qdd, ba, qd, None, y)
+    with pytest.raises(ValueError, match="non-finite"):
+        C.rnea_jacobians(ints, reals, q, qd, qdd, ba, y)
+    bad = x["x"].clone()
+    bad[0, 0] = float("inf")
+    with pytest.raises(ValueError, match="non-finite"):
+        C.aba_solve(ints, reals, fac, bad)

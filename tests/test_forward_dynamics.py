@@ -25,7 +25,7 @@ pin = pytest.importorskip("pinocchio")
 ROBOTS = ["panda", "talos", "g1"]
 SEEDS = {"panda": 11, "talos": 12, "g1": 13}
 N = 6
-BACKENDS = ["cpp", "torch"] if cd.has_op("aba") else ["torch"]
+BACKENDS = ["cpp", "torch"] if cd.available() else ["torch"]
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARM = os.path.join(ROOT, "models", "spherical_arm.xml")
 
@@ -216,7 +216,7 @@ def test_random_trees_vs_pinocchio(seed, n, floating, backend, tmp_path):
 
 
 def test_cpp_matches_torch_reference():
-    if not cd.has_op("aba"):
+    if not cd.available():
         pytest.skip("C++ aba kernel not built")
     for m in (pair("talos")[0], spherical_model()):
         for shape in [(), (3,), (2, 3)]:
@@ -314,7 +314,7 @@ def test_gradcheck_mass_matrix(which, backend):
     assert _gradcheck(lambda a: tc.mass_matrix(m, a), (q,))
 
 
-@pytest.mark.skipif(not cd.has_op("mass_matrix_solve"), reason="C++ kernels not built")
+@pytest.mark.skipif(not cd.available(), reason="C++ kernels not built")
 def test_gradcheck_mass_matrix_inverse():
     """MassMatrixInverseFn on a random floating MJCF tree (bodies of 0.3-3 kg: M^-1 within two decades),
     C++ forward: the torch reference's world-frame CRBA leaves ~1e-12 of rounding in M^-1 at a base 1 m from

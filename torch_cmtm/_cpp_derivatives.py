@@ -24,19 +24,21 @@ from . import _cpp
 from .model import Model
 
 __all__ = ["available", "fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians", "flat_model",
-           "rnea_vjp", "link_vjp", "rnea_jacobians", "coordinate_grad"]
+           "rnea_vjp", "link_vjp", "rnea_jacobians", "coordinate_grad", "aba", "aba_solve", "aba_jacobians",
+           "mass_matrix_solve"]
 
 _OPS = ("fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians", "rnea_vjp", "link_vjp",
-        "rnea_jacobians", "coordinate_grad")
+        "rnea_jacobians", "coordinate_grad", "aba", "aba_solve", "aba_jacobians", "mass_matrix_solve")
+
+
+# every kernel this module wraps is registered (all come with one build of the extension)
+_REGISTERED = _cpp._C is not None and all(hasattr(torch.ops.torch_cmtm, name) for name in _OPS)
 
 
 def available() -> bool:
-    """Whether the C++ derivative kernels are registered (the extension is built with csrc/vjp.cpp and
-    csrc/jacobians.cpp, and not disabled by ``TORCH_CMTM_FORCE_TORCH``)."""
-    if not _cpp.available():
-        return False
-    ns = torch.ops.torch_cmtm
-    return all(hasattr(ns, name) for name in _OPS)
+    """Whether the C++ derivative kernels are registered (the extension is built with csrc/vjp.cpp,
+    csrc/jacobians.cpp and the forward-dynamics kernels, and not disabled by ``TORCH_CMTM_FORCE_TORCH``)."""
+    return _REGISTERED and _cpp.available()
 
 
 def flat_model(model: Model, dtype: torch.dtype):
@@ -199,17 +201,6 @@ def state_jacobians(model: Model, bs, qd: torch.Tensor) -> torch.Tensor:
     return J.reshape(batch + (model.nb, 3, 18, model.nv))
 
 
-_HAS_OP = {}
-
-
-def has_op(name: str) -> bool:
-    """Whether the extension is loaded (and not forced off) and registers ``torch.ops.torch_cmtm.<name>``
-    (kernels added after the first release, e.g. ``aba``, may be missing from an older build)."""
-    if name not in _HAS_OP:
-        _HAS_OP[name] = _cpp.available() and hasattr(torch.ops.torch_cmtm, name)
-    return _HAS_OP[name]
-
-
 def aba(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base_acc: torch.Tensor,
         pivot_min: torch.Tensor, f_ext: Optional[torch.Tensor] = None, save_factors: bool = False):
     """Forward dynamics by the articulated-body algorithm (csrc/aba.h), the twin of
@@ -226,7 +217,7 @@ def aba(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base
 def aba_solve(model: Model, factors: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``M(q)^-1 x`` (..., nv) in O(n) from the ``factors`` :func:`aba` saved at q (csrc/aba.h)."""
     ints, reals = flat_model(model, x.dtype)
-    out = torch.ops.torch_cmtm.aba_solve(ints, reals, factors, x.detach().reshape(-1, model.nv))
+    out = torch.ops.torch_cmtm.aba_solve(ints, reals, factors, x.detach().reshape(math.prod(x.shape[:-1]), model.nv))
     return out.reshape(x.shape)
 
 

@@ -1,10 +1,13 @@
 """``torch.autograd.Function`` subclasses whose backward applies the analytic Jacobians (no graph through the recursions).
 
-Two Functions cover every public quantity:
+The Functions:
   - :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
     anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
     :class:`LinkKinematicsFn` is its fused form for link frames on the C++ path (forward kinematics);
-  - :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
+  - :class:`DynamicsFn` (q, qd, qdd[, f_ext]; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex;
+  - :class:`ForwardDynamicsFn` (q, qd, tau, f_ext) -> qdd (the articulated-body algorithm), whose backward
+    is one ``M^-1`` solve and one inverse-dynamics VJP;
+  - :class:`MassMatrixFn` and :class:`MassMatrixInverseFn`: ``M(q)`` and ``M(q)^-1``.
 
 These Functions are the one autograd path of the library: eager autograd, ``torch.func`` and
 ``torch.compile`` (which traces them, and the C++ custom operators inside through their fake
@@ -246,11 +249,13 @@ class ForwardDynamicsFn(torch.autograd.Function):
 
     @staticmethod
     def forward(q, qd, tau, model, base_acc, f_ext):
+        """``(qdd, factors)``: the articulated-body solution and the factorisation of ``M`` it leaves."""
         qdd, fac = _forward_impl().aba(model, q, qd, tau, base_acc, f_ext, save_factors=True)
         return qdd, (fac if fac is not None else q.new_empty(0))
 
     @staticmethod
     def setup_context(ctx, inputs, output):
+        """Save the inputs, ``qdd`` and the factorisation; only ``qdd`` is differentiable."""
         q, qd, tau, model, base_acc, f_ext = inputs
         ctx.model = model
         ctx.set_materialize_grads(False)
@@ -259,6 +264,7 @@ class ForwardDynamicsFn(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_qdd, _unused):
+        """``lam = M^-1 g_qdd``; then ``g_tau = lam`` and minus the inverse-dynamics VJP with cotangent ``lam``."""
         _check_no_double_backward(g_qdd)
         if g_qdd is None:
             return None, None, None, None, None, None
@@ -283,15 +289,18 @@ class MassMatrixFn(torch.autograd.Function):
 
     @staticmethod
     def forward(q, model):
+        """``M(q)`` by the composite rigid body algorithm (C++ on the CPU)."""
         return _forward_impl().mass_matrix_values(model, q)
 
     @staticmethod
     def setup_context(ctx, inputs, output):
+        """Save ``q`` (the backward runs the inverse-dynamics VJP at ``(q, 0, e_j)``)."""
         ctx.model = inputs[1]
         ctx.save_for_backward(inputs[0])
 
     @staticmethod
     def backward(ctx, G):
+        """``d<G, M(q)>/dq``, mapped to the coordinates passed."""
         _check_no_double_backward(G)
         (q,) = ctx.saved_tensors
         gq = _forward_impl().mass_matrix_vjp(ctx.model, q, G)
@@ -306,17 +315,20 @@ class MassMatrixInverseFn(torch.autograd.Function):
 
     @staticmethod
     def forward(q, model):
+        """``M(q)^-1`` from the CRBA mass matrix and its sparse LTDL factorisation."""
         impl = _forward_impl()
         M = impl.mass_matrix_values(model, q)
         return impl.mass_matrix_solve(model, M, M.new_zeros(M.shape[:-2] + (0,) + M.shape[-2:]), 1.0, True)[1]
 
     @staticmethod
     def setup_context(ctx, inputs, output):
+        """Save ``q`` and ``M^-1``."""
         ctx.model = inputs[1]
         ctx.save_for_backward(inputs[0], output)
 
     @staticmethod
     def backward(ctx, G):
+        """``-M^-T G M^-T`` through the mass-matrix VJP, mapped to the coordinates passed."""
         _check_no_double_backward(G)
         q, Minv = ctx.saved_tensors
         GM = -(Minv.transpose(-1, -2) @ G @ Minv.transpose(-1, -2))

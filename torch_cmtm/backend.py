@@ -315,13 +315,14 @@ def mass_matrix_inverse(m, q):
 # ---- forward dynamics ---------------------------------------------------------------------------------
 
 def _aba_cpp_ok(*ts) -> bool:
-    return uses_cpp(ts[0]) and _cpp_der_ok(*ts) and _cppd.has_op("aba")
+    return uses_cpp(ts[0]) and _cpp_der_ok(*ts)
 
 
 def singular_bodies_error(m, fn: str, singular: torch.Tensor) -> None:
     """Raise the error of a singular mass matrix naming the joints (and their links) whose articulated
-    pivot vanished; nothing when ``singular`` (nb,) is all False (or cannot be inspected)."""
-    if _wrapped(singular) or not bool(singular.any()):
+    pivot vanished; nothing when ``singular`` (nb,) is all False (or cannot be inspected: inside torch.func
+    transforms, and while torch.compile traces, as the non-finite checks of :mod:`.validation`)."""
+    if torch.compiler.is_compiling() or _wrapped(singular) or not bool(singular.any()):
         return
     bodies = [int(b) for b in singular.nonzero()[:, 0]]
     names = []
@@ -356,7 +357,7 @@ def aba(m, q, qd, tau, base_acc, f_ext=None, fn="forward_dynamics", save_factors
 def minv_apply(m, q, x, fn="forward_dynamics", factors=None):
     """``M(q)^-1 x`` (..., nv) in O(n): from the ``factors`` a C++ :func:`aba` saved at q when given (and
     usable here), else by the articulated-body algorithm itself (qd = 0, no gravity, no f_ext)."""
-    if factors is not None and factors.numel() and _cpp_der_ok(q, x) and _cppd.has_op("aba_solve"):
+    if factors is not None and factors.numel() and _cpp_der_ok(q, x):
         return _cppd.aba_solve(m, factors, x)
     return aba(m, q, torch.zeros_like(x), x, _zero_acc(q), None, fn)
 
@@ -390,7 +391,7 @@ def mass_matrix_solve(m, M, B, alpha=1.0, with_inverse=False, fn="mass_matrix_in
     LTDL factorisation (C++ on the CPU, the torch reference elsewhere); raises on a singular ``M``."""
     from .algorithms import forward_dynamics as fd
     thr = fd.pivot_thresholds(m)
-    if _cpp_der_ok(M, B) and _cppd.has_op("mass_matrix_solve"):
+    if _cpp_der_ok(M, B):
         X, Minv, singular = _cppd.mass_matrix_solve(m, M, B, thr, alpha, with_inverse)
     else:
         with torch.no_grad():
@@ -403,7 +404,7 @@ def mass_matrix_solve(m, M, B, alpha=1.0, with_inverse=False, fn="mass_matrix_in
             X = (alpha * sol[..., :c * k]).reshape(sol.shape[:-1] + (c, k)).movedim(-2, -3)
             Minv = sol[..., c * k:] if with_inverse else None
             singular = ~torch.stack(fac[2], -1).reshape(-1, m.nv).all(0) if m.nv else M.new_zeros(0, dtype=torch.bool)
-    if not _wrapped(singular) and bool(singular.any()):  # per dof -> per body
+    if not torch.compiler.is_compiling() and not _wrapped(singular) and bool(singular.any()):  # per dof -> body
         body_flags = torch.zeros(m.nb, dtype=torch.bool)
         body_flags[[m.dof_body[i] for i in singular.nonzero()[:, 0].tolist()]] = True
         singular_bodies_error(m, fn, body_flags)
@@ -415,7 +416,7 @@ def aba_jacobians(m, q, qd, tau, base_acc, f_ext=None, fn="forward_dynamics_jaco
     graph. C++: one fused kernel per sample; elsewhere: ABA, the torque Jacobians of the torch reference at
     the solution, and the LTDL solves."""
     from .algorithms import forward_dynamics as fd
-    if _aba_cpp_ok(q, qd, tau, f_ext) and _cppd.has_op("aba_jacobians"):
+    if _aba_cpp_ok(q, qd, tau, f_ext):
         J, singular = _cppd.aba_jacobians(m, q, qd, tau, base_acc, fd.pivot_thresholds(m), f_ext)
         singular_bodies_error(m, fn, singular)
         return J

@@ -36,13 +36,15 @@ __all__ = ["aba", "pivot_thresholds", "ldl", "ldl_solve", "dof_parents", "ltdl_f
 PIVOT_RTOL = 100.0
 
 
+@torch._dynamo.assume_constant_result
 def pivot_thresholds(model: Model) -> torch.Tensor:
     """Per dof (nv,): the smallest articulated-body pivot accepted for that joint direction.
 
     ``S_b = sum over the subtree of b of |M_c|`` (entrywise, each body about its own origin: a
     configuration-independent bound on the size of what the pivots are computed from), and the threshold
     of column ``k`` of ``K_b`` is ``PIVOT_RTOL * eps * |k|^T S_b |k|``: zero for a joint that moves no
-    inertia at all. Cached on the model (:meth:`Model._cached`, rebuilt when ``M`` or ``axis`` changes).
+    inertia at all. Cached on the model (:meth:`Model._cached`, rebuilt when ``M`` or ``axis`` changes);
+    ``torch.compile`` runs it eagerly while tracing and keeps the result as a constant of the graph.
     """
     return model._cached("aba_pivot_min", ("M", "axis"), lambda: _pivot_thresholds(model))
 
