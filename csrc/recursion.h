@@ -259,10 +259,11 @@ inline void body_force(const FlatModel<S>& m, int64_t b, const V* v, const V* a,
 // dynamics.body_forces when fj is not null): relative poses Rr/pr, twists v, accelerations a, world poses
 // when R/p are not null, the parent's motion seen in each body vp/ap when not null, inertial forces when f
 // is not null (fj needs them: f may be null only if the caller does not want them kept). Arrays are
-// nb x {9, 3, 6}.
+// nb x {9, 3, 6}. fext (nb x 6, may be null): external body-frame wrenches subtracted from the inertial
+// forces, f = M dv - [v .]^T M v - fext (dynamics.inertial_forces).
 template <typename S, typename V>
 inline void forward_sample(const FlatModel<S>& m, const V* q, const V* qd, const V* qdd, const V* ba, V* R, V* p,
-                           V* Rr, V* pr, V* v, V* a, V* vp, V* ap, V* f, V* fj) {
+                           V* Rr, V* pr, V* v, V* a, V* vp, V* ap, V* f, V* fj, const V* fext = nullptr) {
   const int64_t nb = m.nb;
   for (int64_t b = 0; b < nb; ++b) {
     const int64_t s = m.q_start[b], par = m.parent[b];
@@ -285,6 +286,8 @@ inline void forward_sample(const FlatModel<S>& m, const V* q, const V* qd, const
                 v + 6 * b, a + 6 * b);
     if (fj != nullptr) {  // Eq. (18) while the body's motion is in registers
       body_force(m, b, v + 6 * b, a + 6 * b, fj + 6 * b);
+      if (fext != nullptr)
+        for (int i = 0; i < 6; ++i) fj[6 * b + i] -= fext[6 * b + i];
       if (f != nullptr) sm::copy6(fj + 6 * b, f + 6 * b);
     }
   }

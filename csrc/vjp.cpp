@@ -107,27 +107,32 @@ void dynamics_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* Rr, const T*
 
 // rnea_vjp: the same VJP, recomputing the forward states of each sample (W samples per step, lanes.h)
 // into a per-thread scratch (checkpointing): the autograd Function then saves only (q, qd, qdd) and the
-// forward is the fused rnea.
+// forward is the fused rnea. With external wrenches fext (N, nb, 6) the joint forces include them (that
+// is all the q-derivative needs), and glam (N, nb, 6), when not null, receives the force cotangents
+// lambda (the cotangent of fext_b is -lambda_b: the caller negates).
 template <typename T>
 void rnea_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
-                     int64_t ba_stride, const T* gtau, const T* gF, T* gq, T* gqd, T* gqdd, lanes::Flag& bad) {
+                     int64_t ba_stride, const T* gtau, const T* gF, const T* fext, T* gq, T* gqd, T* gqdd, T* glam,
+                     lanes::Flag& bad) {
   const int64_t nb = m.nb, nv = m.nv;
   lanes::batch_for<T>(N, [&](auto tag, int64_t n0) {
     using V = typename decltype(tag)::type;
-    V* buf = lanes::scratch<V>(66 * nb + 7 * nv + 12);
+    V* buf = lanes::scratch<V>(66 * nb + 7 * nv + 12 + (fext ? 6 * nb : 0));
     V *Rr = buf, *pr = Rr + 9 * nb, *v = pr + 3 * nb, *a = v + 6 * nb, *vp = a + 6 * nb, *ap = vp + 6 * nb,
       *fj = ap + 6 * nb, *sc = fj + 6 * nb, *qv = sc + 24 * nb, *qdv = qv + nv, *qddv = qdv + nv, *gtv = qddv + nv,
-      *oq = gtv + nv, *oqd = oq + nv, *oqdd = oqd + nv, *bav = oqdd + nv, *gFv = bav + 6;
+      *oq = gtv + nv, *oqd = oq + nv, *oqdd = oqd + nv, *bav = oqdd + nv, *gFv = bav + 6, *fv = gFv + 6;
     bad |= lanes::load(q, nv, n0, nv, qv) | lanes::load(qd, nv, n0, nv, qdv) | lanes::load(qdd, nv, n0, nv, qddv);
+    if (fext) bad |= lanes::load(fext, 6 * nb, n0, 6 * nb, fv);
     if (ba_stride) lanes::load(ba, ba_stride, n0, 6, bav); else sm::copy6(ba, bav);
     if (gtau) lanes::load(gtau, nv, n0, nv, gtv);
     if (gF) lanes::load(gF, 6, n0, 6, gFv); else sm::zero6(gFv);
     forward_sample(m, qv, qdv, qddv, bav, static_cast<V*>(nullptr), static_cast<V*>(nullptr), Rr, pr, v, a, vp, ap,
-                   static_cast<V*>(nullptr), fj);
+                   static_cast<V*>(nullptr), fj, fext ? static_cast<const V*>(fv) : nullptr);
     dynamics_vjp_sample(m, Rr, pr, v, vp, ap, fj, qdv, gtau ? gtv : static_cast<V*>(nullptr), gFv, sc, oq, oqd, oqdd);
     lanes::store(oq, nv, gq, nv, n0);
     lanes::store(oqd, nv, gqd, nv, n0);
     lanes::store(oqdd, nv, gqdd, nv, n0);
+    if (glam != nullptr) lanes::store(sc, 6 * nb, glam, 6 * nb, n0);  // the scratch starts with lambda
   });
 }
 
@@ -220,11 +225,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> link_vjp(const at::Tensor& ints, 
   return {gq, gqd, gqdd};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> rnea_vjp(const at::Tensor& ints, const at::Tensor& reals,
-                                                        const at::Tensor& q_, const at::Tensor& qd_,
-                                                        const at::Tensor& qdd_, const at::Tensor& base_acc_,
-                                                        const std::optional<at::Tensor>& g_tau,
-                                                        const std::optional<at::Tensor>& g_F) {
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> rnea_vjp(
+    const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q_, const at::Tensor& qd_,
+    const at::Tensor& qdd_, const at::Tensor& base_acc_, const std::optional<at::Tensor>& g_tau,
+    const std::optional<at::Tensor>& g_F, const std::optional<at::Tensor>& f_ext_) {
   const char* fn = "torch_cmtm.rnea_vjp";
   const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_);
   const int64_t N = in.N, nv = in.nv, bas = in.ba_stride;
@@ -232,17 +236,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> rnea_vjp(const at::Tensor& ints, 
   at::Tensor gt, gF;
   if (g_tau.has_value()) gt = check_joint_input(*g_tau, fn, "g_tau", N, nv, reals);
   if (g_F.has_value()) gF = check_joint_input(*g_F, fn, "g_F", N, 6, reals);
+  const at::Tensor fext = check_f_ext(f_ext_, fn, N, ints, reals);
+  const int64_t nb = ints.data_ptr<int64_t>()[0];
   at::Tensor gq = at::empty({N, nv}, qd.options()), gqd = at::empty({N, nv}, qd.options()),
              gqdd = at::empty({N, nv}, qd.options());
+  // lambda only when external wrenches are given (their cotangent); else an empty tensor
+  at::Tensor glam = fext.defined() ? at::empty({N, nb, 6}, qd.options()) : at::empty({0}, qd.options());
   lanes::Flag bad;
   AT_DISPATCH_FLOATING_TYPES(qd.scalar_type(), "torch_cmtm_rnea_vjp", [&] {
     const auto m = view_model<scalar_t>(ints, reals);
     auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
     rnea_vjp_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, gt.defined() ? P(gt) : nullptr,
-                              gF.defined() ? P(gF) : nullptr, P(gq), P(gqd), P(gqdd), bad);
+                              gF.defined() ? P(gF) : nullptr, fext.defined() ? P(fext) : nullptr, P(gq), P(gqd),
+                              P(gqdd), fext.defined() ? P(glam) : nullptr, bad);
   });
-  TORCH_CHECK_VALUE(!bad, fn, ": q, qd or qdd contains non-finite values (NaN or inf)");
-  return {gq, gqd, gqdd};
+  TORCH_CHECK_VALUE(!bad, fn, ": q, qd, qdd or f_ext contains non-finite values (NaN or inf)");
+  return {gq, gqd, gqdd, glam};
 }
 
 // Cotangent of the local tangent -> cotangent of the coordinates (autograd.tangent_to_coordinate_grad):
@@ -385,7 +394,7 @@ TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
         "Tensor fj, Tensor qd, Tensor? g_tau, Tensor? g_F) -> (Tensor, Tensor, Tensor)");
   m.def("coordinate_grad(Tensor ints, Tensor reals, Tensor q, Tensor g) -> Tensor");
   m.def("rnea_vjp(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc, Tensor? g_tau, "
-        "Tensor? g_F) -> (Tensor, Tensor, Tensor)");
+        "Tensor? g_F, Tensor? f_ext=None) -> (Tensor, Tensor, Tensor, Tensor)");
   m.def("link_vjp(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor gR, Tensor gp, Tensor gv, "
         "Tensor ga) -> (Tensor, Tensor, Tensor)");
 }

@@ -24,19 +24,21 @@ from . import _cpp
 from .model import Model
 
 __all__ = ["available", "fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians", "flat_model",
-           "rnea_vjp", "link_vjp", "rnea_jacobians", "coordinate_grad"]
+           "rnea_vjp", "link_vjp", "rnea_jacobians", "coordinate_grad", "aba", "aba_solve", "aba_jacobians",
+           "mass_matrix_solve"]
 
 _OPS = ("fk_vjp", "dynamics_vjp", "dynamics_jacobians", "state_jacobians", "rnea_vjp", "link_vjp",
-        "rnea_jacobians", "coordinate_grad")
+        "rnea_jacobians", "coordinate_grad", "aba", "aba_solve", "aba_jacobians", "mass_matrix_solve")
+
+
+# every kernel this module wraps is registered (all come with one build of the extension)
+_REGISTERED = _cpp._C is not None and all(hasattr(torch.ops.torch_cmtm, name) for name in _OPS)
 
 
 def available() -> bool:
-    """Whether the C++ derivative kernels are registered (the extension is built with csrc/vjp.cpp and
-    csrc/jacobians.cpp, and not disabled by ``TORCH_CMTM_FORCE_TORCH``)."""
-    if not _cpp.available():
-        return False
-    ns = torch.ops.torch_cmtm
-    return all(hasattr(ns, name) for name in _OPS)
+    """Whether the C++ derivative kernels are registered (the extension is built with csrc/vjp.cpp,
+    csrc/jacobians.cpp and the forward-dynamics kernels, and not disabled by ``TORCH_CMTM_FORCE_TORCH``)."""
+    return _REGISTERED and _cpp.available()
 
 
 def flat_model(model: Model, dtype: torch.dtype):
@@ -125,14 +127,20 @@ def _state_args(fn: str, model: Model, q, qd, qdd, base_acc):
 
 
 def rnea_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
-             g_tau: Optional[torch.Tensor], g_F: Optional[torch.Tensor]):
+             g_tau: Optional[torch.Tensor], g_F: Optional[torch.Tensor], f_ext: Optional[torch.Tensor] = None):
     """:func:`dynamics_vjp` from the inputs: each sample's forward states are recomputed in a scratch
-    buffer (checkpointing), so the autograd Function saves only (q, qd, qdd). Each result is (..., nv)."""
+    buffer (checkpointing), so the autograd Function saves only (q, qd, qdd). Each result is (..., nv).
+
+    With external wrenches ``f_ext`` (..., nb, 6) (body frame, subtracted from the inertial forces) a fourth
+    result is returned: their cotangent ``g_fext`` (..., nb, 6) (minus the force cotangents lambda of
+    :func:`torch_cmtm.algorithms.derivatives.force_cotangents`)."""
     batch, F, args = _state_args("torch_cmtm rnea_vjp", model, q, qd, qdd, base_acc)
     gt = None if g_tau is None else F("g_tau", g_tau, (model.nv,))
     gF = None if g_F is None else F("g_F", g_F, (6,))
-    out = torch.ops.torch_cmtm.rnea_vjp(*args, gt, gF)
-    return tuple(o.reshape(batch + (model.nv,)) for o in out)
+    fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
+    gq, gqd, gqdd, lam = torch.ops.torch_cmtm.rnea_vjp(*args, gt, gF, fe)
+    out = tuple(o.reshape(batch + (model.nv,)) for o in (gq, gqd, gqdd))
+    return out if f_ext is None else out + (-lam.reshape(batch + (model.nb, 6)),)
 
 
 def link_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, gR: torch.Tensor,
@@ -162,11 +170,13 @@ def coordinate_grad(model: Model, q: torch.Tensor, g: torch.Tensor) -> torch.Ten
     return out.reshape(batch + (model.nq,))
 
 
-def rnea_jacobians(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor):
+def rnea_jacobians(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
+                   f_ext: Optional[torch.Tensor] = None):
     """:func:`dynamics_jacobians` from the inputs, the forward states computed per sample in C++:
-    ``(dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``."""
-    batch, _, args = _state_args("torch_cmtm rnea_jacobians", model, q, qd, qdd, base_acc)
-    dtau, dF = torch.ops.torch_cmtm.rnea_jacobians(*args)
+    ``(dtau (..., 3, nv, nv), dF (..., 3, 6, nv))``; ``f_ext`` (..., nb, 6) optional body-frame wrenches."""
+    batch, F, args = _state_args("torch_cmtm rnea_jacobians", model, q, qd, qdd, base_acc)
+    fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
+    dtau, dF = torch.ops.torch_cmtm.rnea_jacobians(*args, fe)
     nv = model.nv
     return dtau.reshape(batch + (3, nv, nv)), dF.reshape(batch + (3, 6, nv))
 
@@ -189,3 +199,60 @@ def state_jacobians(model: Model, bs, qd: torch.Tensor) -> torch.Tensor:
     batch, ints, reals, F, st = _setup(fn, model, bs, qd)
     J = torch.ops.torch_cmtm.state_jacobians(ints, reals, st["Rr"], st["pr"], st["vp"], st["ap"], st["qd"])
     return J.reshape(batch + (model.nb, 3, 18, model.nv))
+
+
+def aba(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base_acc: torch.Tensor,
+        pivot_min: torch.Tensor, f_ext: Optional[torch.Tensor] = None, save_factors: bool = False):
+    """Forward dynamics by the articulated-body algorithm (csrc/aba.h), the twin of
+    :func:`torch_cmtm.algorithms.forward_dynamics.aba`: ``(qdd (..., nv), singular (nb,) bool, factors)``
+    with ``factors`` (N, F) the factorisation of M for :func:`aba_solve` when ``save_factors`` (else None)."""
+    fn = "torch_cmtm aba"
+    batch, F, (ints, reals, q2, qd2, tau2, ba) = _state_args(fn, model, q, qd, tau, base_acc)
+    fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
+    qdd, singular, fac = torch.ops.torch_cmtm.aba(ints, reals, q2, qd2, tau2, ba, pivot_min.detach().to(q.dtype),
+                                                  model.nb, fe, bool(save_factors))
+    return qdd.reshape(batch + (model.nv,)), singular, (fac if save_factors else None)
+
+
+def aba_solve(model: Model, factors: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``M(q)^-1 x`` (..., nv) in O(n) from the ``factors`` :func:`aba` saved at q (csrc/aba.h)."""
+    ints, reals = flat_model(model, x.dtype)
+    out = torch.ops.torch_cmtm.aba_solve(ints, reals, factors, x.detach().reshape(math.prod(x.shape[:-1]), model.nv))
+    return out.reshape(x.shape)
+
+
+def mass_matrix_solve(model: Model, M: torch.Tensor, B: torch.Tensor, pivot_min: torch.Tensor, alpha: float = 1.0,
+                      with_inverse: bool = False):
+    """``alpha M^-1 B`` for blocks ``B`` (..., c, nv, k) by the sparse LTDL factorisation of ``M`` (..., nv, nv)
+    (csrc/mass_matrix_solve.cpp, the twin of ``forward_dynamics.ltdl_factor``/``ltdl_solve``), and
+    ``M^-1`` itself when ``with_inverse``. Returns ``(X (..., c, nv, k), Minv (..., nv, nv) or None,
+    singular (nv,) bool)``. Views whose per-sample block is contiguous are read without a copy."""
+    nv = model.nv
+    batch = tuple(M.shape[:-2])
+    N = math.prod(batch)
+    ints, reals = flat_model(model, M.dtype)
+
+    def flat(x, inner):
+        x = x.detach().reshape((N,) + inner)
+        ok = all(x.stride(d) == math.prod(x.shape[d + 1:]) or x.shape[d] == 1 for d in range(1, x.dim()))
+        return x if ok else x.contiguous()
+
+    X, Minv, singular = torch.ops.torch_cmtm.mass_matrix_solve(
+        ints, reals, flat(M, (nv, nv)), flat(B, tuple(B.shape[-3:])), pivot_min.detach().to(M.dtype),
+        float(alpha), bool(with_inverse))
+    X = X.reshape(batch + tuple(B.shape[-3:]))
+    return X, (Minv.reshape(batch + (nv, nv)) if with_inverse else None), singular
+
+
+def aba_jacobians(model: Model, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor, base_acc: torch.Tensor,
+                  pivot_min: torch.Tensor, f_ext: Optional[torch.Tensor] = None):
+    """Forward-dynamics Jacobians fused per sample (csrc/aba_derivatives.cpp): ``(J (..., 3, nv, nv),
+    singular (nb,) bool)`` with ``J[..., 0] = dqdd/dq`` (tangent), ``J[..., 1] = dqdd/dqd``,
+    ``J[..., 2] = M^-1``."""
+    fn = "torch_cmtm aba_jacobians"
+    batch, F, (ints, reals, q2, qd2, tau2, ba) = _state_args(fn, model, q, qd, tau, base_acc)
+    fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
+    J, singular = torch.ops.torch_cmtm.aba_jacobians(ints, reals, q2, qd2, tau2, ba, pivot_min.detach().to(q.dtype),
+                                                     model.nb, fe)
+    nv = model.nv
+    return J.reshape(batch + (3, nv, nv)), singular

@@ -35,11 +35,11 @@ def register() -> None:
         return None
 
     @reg("rnea")
-    def _rnea(ints, reals, q, qd, qdd, base_acc):  # (N, nv), or (nv,) for one state
+    def _rnea(ints, reals, q, qd, qdd, base_acc, f_ext=None):  # (N, nv), or (nv,) for one state
         return e(qd)
 
     @reg("external_wrench")
-    def _external_wrench(ints, reals, q, qd, qdd, base_acc):
+    def _external_wrench(ints, reals, q, qd, qdd, base_acc, f_ext=None):
         return new(qd, *qd.shape[:-1], 6)
 
     @reg("forward")
@@ -59,8 +59,9 @@ def register() -> None:
         return new(q, q.shape[0], q.shape[1], q.shape[1])
 
     @reg("rnea_vjp")
-    def _rnea_vjp(ints, reals, q, qd, qdd, base_acc, g_tau, g_F):
-        return three(qd)
+    def _rnea_vjp(ints, reals, q, qd, qdd, base_acc, g_tau, g_F, f_ext=None):  # lambda only with f_ext
+        lam = new(qd, 0) if f_ext is None else e(f_ext)
+        return three(qd) + (lam,)
 
     @reg("link_vjp")
     def _link_vjp(ints, reals, q, qd, qdd, gR, gp, gv, ga):
@@ -83,7 +84,7 @@ def register() -> None:
         return new(qd, N, 3, nv, nv), new(qd, N, 3, 6, nv)
 
     @reg("rnea_jacobians")
-    def _rnea_jacobians(ints, reals, q, qd, qdd, base_acc):
+    def _rnea_jacobians(ints, reals, q, qd, qdd, base_acc, f_ext=None):
         return jac(qd)
 
     @reg("dynamics_jacobians")
@@ -107,3 +108,24 @@ def register() -> None:
     @reg("regressor_vjp")
     def _regressor_vjp(ints, reals, q, qd, qdd, base_acc, G, wrench):
         return three(qd)
+    # forward dynamics (csrc/aba.cpp, aba_derivatives.cpp, mass_matrix_solve.cpp): nb is an argument
+    @reg("aba")
+    def _aba(ints, reals, q, qd, tau, base_acc, pivot_min, nb, f_ext=None, save_factors=False):
+        N = qd.shape[0] if qd.dim() == 2 else 1  # (N, nv), or (nv,) for one state
+        fac = new(qd, N, 12 * nb + 13 * qd.shape[-1]) if save_factors else new(qd, 0)
+        return e(qd), qd.new_empty((nb,), dtype=torch.bool), fac
+
+    @reg("aba_solve")
+    def _aba_solve(ints, reals, factors, x):
+        return e(x)
+
+    @reg("aba_jacobians")
+    def _aba_jacobians(ints, reals, q, qd, tau, base_acc, pivot_min, nb, f_ext=None):
+        N, nv = qd.shape
+        return new(qd, N, 3, nv, nv), qd.new_empty((nb,), dtype=torch.bool)
+
+    @reg("mass_matrix_solve")
+    def _mass_matrix_solve(ints, reals, M, B, pivot_min, alpha, with_inverse):
+        N, nv = M.shape[0], M.shape[-1]
+        Minv = new(M, N, nv, nv) if with_inverse else new(M, 0)
+        return e(B), Minv, M.new_empty((nv,), dtype=torch.bool)

@@ -1,10 +1,13 @@
 """``torch.autograd.Function`` subclasses whose backward applies the analytic Jacobians (no graph through the recursions).
 
-Two Functions cover every public quantity:
+The Functions:
   - :class:`KinematicsFn` (q, qd, qdd) -> body poses, twists and accelerations; link frames, the CoM and
     anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
     :class:`LinkKinematicsFn` is its fused form for link frames on the C++ path (forward kinematics);
-  - :class:`DynamicsFn` (q, qd, qdd; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex.
+  - :class:`DynamicsFn` (q, qd, qdd[, f_ext]; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex;
+  - :class:`ForwardDynamicsFn` (q, qd, tau, f_ext) -> qdd (the articulated-body algorithm), whose backward
+    is one ``M^-1`` solve and one inverse-dynamics VJP;
+  - :class:`MassMatrixFn` and :class:`MassMatrixInverseFn`: ``M(q)`` and ``M(q)^-1``.
 
 These Functions are the one autograd path of the library: eager autograd, ``torch.func`` and
 ``torch.compile`` (which traces them, and the C++ custom operators inside through their fake
@@ -26,8 +29,8 @@ from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
 from .model import FREE, PLANAR, SPHERICAL, Model
 
-__all__ = ["KinematicsFn", "LinkKinematicsFn", "DynamicsFn", "RegressorFn", "tangent_to_coordinate_grad",
-           "coordinate_jacobian"]
+__all__ = ["KinematicsFn", "LinkKinematicsFn", "DynamicsFn", "ForwardDynamicsFn", "MassMatrixFn",
+           "MassMatrixInverseFn", "RegressorFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
 
 
 _MAPPED = (SPHERICAL, FREE, PLANAR)  # joints whose coordinates are not their local tangent
@@ -161,24 +164,27 @@ class LinkKinematicsFn(torch.autograd.Function):
 
 
 class DynamicsFn(torch.autograd.Function):
-    """(q, qd, qdd) -> (tau, F_ex) with the base acceleration ``[-g; 0]`` (not differentiated).
+    """(q, qd, qdd[, f_ext]) -> (tau, F_ex) with the base acceleration ``[-g; 0]`` (not differentiated).
 
-    ``which`` ("tau", "wrench" or "both") says which outputs the caller uses. On the C++ path the forward
-    is the fused recursion and the backward recomputes the states per sample (nothing but the inputs is
-    saved); on the torch path the forward states are saved for the backward.
+    ``which`` ("tau", "wrench" or "both") says which outputs the caller uses. ``f_ext`` (..., nb, 6),
+    optional (pass it only when there are external wrenches): body-frame wrenches subtracted from each
+    body's inertial force; its cotangent is minus the force cotangents of the force balance
+    (``derivatives.force_cotangents``), and it enters the q-derivative through the joint forces. On the C++
+    path the forward is the fused recursion and the backward recomputes the states per sample (nothing but
+    the inputs is saved); on the torch path the forward states are saved for the backward.
     """
 
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(q, qd, qdd, model, base_acc, which):
+    def forward(q, qd, qdd, model, base_acc, which, f_ext=None):
         """``(tau, F_ex)``, followed by the saved states when the forward ran on the torch reference."""
         impl = _forward_impl()
-        if impl.fused_dynamics_ok(q, qd, qdd):
-            tau = impl._cpp.rnea(model, q, qd, qdd, base_acc) if which != "wrench" else q.new_empty(0)
-            F = impl._cpp.external_wrench(model, q, qd, qdd, base_acc) if which != "tau" else q.new_empty(0)
+        if impl.fused_dynamics_ok(q, qd, qdd, f_ext):
+            tau = impl._cpp.rnea(model, q, qd, qdd, base_acc, f_ext) if which != "wrench" else q.new_empty(0)
+            F = impl._cpp.external_wrench(model, q, qd, qdd, base_acc, f_ext) if which != "tau" else q.new_empty(0)
             return (tau, F)
-        bs, fr = impl.forward_states(model, q, qd, qdd, base_acc, with_forces=True)
+        bs, fr = impl.forward_states(model, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
         from .algorithms.dynamics import external_wrench_from, torques_from
         tau = torques_from(model, fr.fj)
         F = external_wrench_from(model, bs, fr.fj)
@@ -187,13 +193,16 @@ class DynamicsFn(torch.autograd.Function):
     @staticmethod
     def setup_context(ctx, inputs, output):
         """Save the inputs (and the states of a torch-reference forward); only tau and F_ex are differentiable."""
-        q, qd, qdd, model, base_acc, which = inputs
+        q, qd, qdd, model, base_acc, which = inputs[:6]
+        f_ext = inputs[6] if len(inputs) > 6 else None
         ctx.model = model
+        ctx.n_inputs = len(inputs)
+        ctx.has_f_ext = f_ext is not None
         ctx.set_materialize_grads(False)  # the saved intermediates never get (zero-filled) grads
         ctx.mark_non_differentiable(*output[2:])
         ctx.recompute = len(output) == 2
         ctx.which = which
-        ctx.save_for_backward(q, qd, qdd, base_acc, *output[2:])
+        ctx.save_for_backward(q, qd, qdd, base_acc, f_ext, *output[2:])
 
     @staticmethod
     def backward(ctx, g_tau, g_F, *unused):
@@ -202,20 +211,129 @@ class DynamicsFn(torch.autograd.Function):
         # an output the caller did not ask for is empty; torch.compile may hand it a (zero) grad all the same
         g_tau = None if ctx.which == "wrench" else g_tau
         g_F = None if ctx.which == "tau" else g_F
-        q, qd, qdd, base_acc, *saved = ctx.saved_tensors
+        q, qd, qdd, base_acc, f_ext, *saved = ctx.saved_tensors
+        pad = (None,) * (ctx.n_inputs - 3)
         if g_tau is None and g_F is None:
-            return None, None, None, None, None, None
+            return (None, None, None) + pad
         m = ctx.model
         impl = _forward_impl()
-        if ctx.recompute and impl.fused_dynamics_ok(q, qd, qdd, g_tau, g_F):
-            gq, gqd, gqdd = impl._cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F)
+        g_fext = None
+        if ctx.recompute and impl.fused_dynamics_ok(q, qd, qdd, g_tau, g_F, f_ext):
+            out = impl._cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext)
+            gq, gqd, gqdd = out[:3]
+            g_fext = out[3] if f_ext is not None else None
         else:
             if ctx.recompute:  # saved nothing (C++ forward) but cannot use the C++ backward here
-                bs, fr = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=True)
+                bs, fr = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
             else:
                 bs, fr = BodyStates(*saved[:8]), Forces(None, saved[8])
             gq, gqd, gqdd = impl.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
-        return tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None
+            if f_ext is not None and ctx.needs_input_grad[6]:
+                g_fext = impl.f_ext_vjp(m, bs, g_tau, g_F)
+        grads = (tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None)
+        return grads + ((g_fext,) if ctx.n_inputs > 6 else ())
+
+
+class ForwardDynamicsFn(torch.autograd.Function):
+    """(q, qd, tau, f_ext or None) -> qdd by the articulated-body algorithm; base acceleration ``[-g; 0]``.
+
+    Backward (never autograd through ABA): ``ID(q, qd, FD(q, qd, tau)) = tau`` gives
+    ``d qdd = M^-1 (d tau - d ID)`` (Carpentier & Mansard 2018), so with ``lam = M^-1 g_qdd`` (O(n): the
+    factorisation of ``M`` the C++ forward leaves, or the articulated-body algorithm itself)
+    ``g_tau = lam`` and ``g_(q, qd, f_ext) = -`` the inverse-dynamics VJP at ``(q, qd, qdd)`` with
+    cotangent ``lam`` (:func:`backend.rnea_vjp`, fused in C++ on the CPU). The second output is that
+    factorisation (empty on the torch path; not differentiable).
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, qd, tau, model, base_acc, f_ext):
+        """``(qdd, factors)``: the articulated-body solution and the factorisation of ``M`` it leaves."""
+        qdd, fac = _forward_impl().aba(model, q, qd, tau, base_acc, f_ext, save_factors=True)
+        return qdd, (fac if fac is not None else q.new_empty(0))
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        """Save the inputs, ``qdd`` and the factorisation; only ``qdd`` is differentiable."""
+        q, qd, tau, model, base_acc, f_ext = inputs
+        ctx.model = model
+        ctx.set_materialize_grads(False)
+        ctx.mark_non_differentiable(output[1])
+        ctx.save_for_backward(q, qd, output[0], base_acc, f_ext, output[1])
+
+    @staticmethod
+    def backward(ctx, g_qdd, _unused):
+        """``lam = M^-1 g_qdd``; then ``g_tau = lam`` and minus the inverse-dynamics VJP with cotangent ``lam``."""
+        _check_no_double_backward(g_qdd)
+        if g_qdd is None:
+            return None, None, None, None, None, None
+        q, qd, qdd, base_acc, f_ext, fac = ctx.saved_tensors
+        m = ctx.model
+        impl = _forward_impl()
+        lam = impl.minv_apply(m, q, g_qdd, factors=fac)
+        out = impl.rnea_vjp(m, q, qd, qdd, base_acc, lam, None, f_ext)
+        g_fext = -out[3] if f_ext is not None else None
+        return -tangent_to_coordinate_grad(m, q, out[0]), -out[1], lam, None, None, g_fext
+
+
+class MassMatrixFn(torch.autograd.Function):
+    """q -> M(q) (..., nv, nv) by the composite rigid body algorithm, with an analytic backward.
+
+    ``M_ij = tau_i(q, 0, e_j)`` without gravity, so ``d<G, M>/dq = sum_j`` VJP of the inverse dynamics at
+    ``(q, 0, e_j)`` with cotangent ``G[:, j]``: one batched call of the O(n) VJP over the nv unit
+    accelerations (O(n^2) per state, no autograd through CRBA).
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, model):
+        """``M(q)`` by the composite rigid body algorithm (C++ on the CPU)."""
+        return _forward_impl().mass_matrix_values(model, q)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        """Save ``q`` (the backward runs the inverse-dynamics VJP at ``(q, 0, e_j)``)."""
+        ctx.model = inputs[1]
+        ctx.save_for_backward(inputs[0])
+
+    @staticmethod
+    def backward(ctx, G):
+        """``d<G, M(q)>/dq``, mapped to the coordinates passed."""
+        _check_no_double_backward(G)
+        (q,) = ctx.saved_tensors
+        gq = _forward_impl().mass_matrix_vjp(ctx.model, q, G)
+        return tangent_to_coordinate_grad(ctx.model, q, gq), None
+
+
+class MassMatrixInverseFn(torch.autograd.Function):
+    """q -> M(q)^-1 (..., nv, nv) by the sparse LTDL factorisation of M; backward through
+    ``d(M^-1) = -M^-1 dM M^-1`` and the analytic mass-matrix VJP of :class:`MassMatrixFn`."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(q, model):
+        """``M(q)^-1`` from the CRBA mass matrix and its sparse LTDL factorisation."""
+        impl = _forward_impl()
+        M = impl.mass_matrix_values(model, q)
+        return impl.mass_matrix_solve(model, M, M.new_zeros(M.shape[:-2] + (0,) + M.shape[-2:]), 1.0, True)[1]
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        """Save ``q`` and ``M^-1``."""
+        ctx.model = inputs[1]
+        ctx.save_for_backward(inputs[0], output)
+
+    @staticmethod
+    def backward(ctx, G):
+        """``-M^-T G M^-T`` through the mass-matrix VJP, mapped to the coordinates passed."""
+        _check_no_double_backward(G)
+        q, Minv = ctx.saved_tensors
+        GM = -(Minv.transpose(-1, -2) @ G @ Minv.transpose(-1, -2))
+        gq = _forward_impl().mass_matrix_vjp(ctx.model, q, GM)
+        return tangent_to_coordinate_grad(ctx.model, q, gq), None
 
 
 class RegressorFn(torch.autograd.Function):

@@ -205,11 +205,11 @@ def _linear_in_inertia(term):
     return deco
 
 
-def _torque_term(md, q, qd, qdd, base_acc):
+def _torque_term(md, q, qd, qdd, base_acc, f_ext=None):  # f_ext enters linearly, independent of phi
     return regressor_values(md, q, qd, qdd, base_acc, "torque")
 
 
-def _wrench_term(md, q, qd, qdd, base_acc):
+def _wrench_term(md, q, qd, qdd, base_acc, f_ext=None):
     return regressor_values(md, q, qd, qdd, base_acc, "wrench")
 
 
@@ -225,13 +225,18 @@ def _mass_matrix_term(md, q):
 # ---- primitives used by the autograd Functions ------------------------------------------------------
 
 @_inertia_free
-def forward_states(m, q, qd, qdd, base_acc, with_forces: bool):
-    """Values of one forward pass (no autograd graph): body states and, if asked, forces."""
+def forward_states(m, q, qd, qdd, base_acc, with_forces: bool, f_ext=None):
+    """Values of one forward pass (no autograd graph): body states and, if asked, forces (with the
+    external wrenches ``f_ext`` (..., nb, 6) subtracted, when given)."""
     if uses_cpp(q) and hasattr(_cpp, "forward"):
-        return _cpp.forward(m, q, qd, qdd, base_acc, with_forces)
+        if f_ext is None or not with_forces:
+            return _cpp.forward(m, q, qd, qdd, base_acc, with_forces)
+        bs = _cpp.forward(m, q, qd, qdd, base_acc, False)[0]
+        with torch.no_grad():
+            return bs, dyn.body_forces(m, bs, f_ext)
     with torch.no_grad():
         bs = body_states(m, q, qd, qdd, base_acc)
-        return bs, (dyn.body_forces(m, bs) if with_forces else None)
+        return bs, (dyn.body_forces(m, bs, f_ext) if with_forces else None)
 
 
 def _cpp_der_ok(*ts) -> bool:
@@ -253,6 +258,11 @@ def dynamics_vjp(m, bs, fr, qd, g_tau, g_F):
     if _cpp_der_ok(qd, bs.v, g_tau, g_F):
         return _cppd.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
     return der.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+
+
+def f_ext_vjp(m, bs, g_tau, g_F):
+    """Cotangent (..., nb, 6) of the external wrenches of (tau, F_ex): minus the force cotangents."""
+    return -der.force_cotangents(m, bs, g_tau, g_F)[0]
 
 
 @_inertia_free
@@ -294,17 +304,22 @@ def body_kinematics(m, q, qd, qdd, base_acc=None) -> BodyStates:
     return forward_states(m, q, qd, qdd, ba, False)[0]
 
 
-def joint_forces(m, q, qd, qdd, base_acc) -> "dyn.Forces":
+def _grad_inputs(q, qd, qdd, f_ext):
+    return (q, qd, qdd) if f_ext is None else (q, qd, qdd, f_ext)
+
+
+def joint_forces(m, q, qd, qdd, base_acc, f_ext=None) -> "dyn.Forces":
     """Inertial and joint constraint forces (Eqs. 18, 31). Without a gradient: one forward pass (C++ on
     the CPU). With one: the body states of :func:`body_kinematics` (analytic backward) and the closed-form
     force balance :func:`~torch_cmtm.algorithms.dynamics.joint_forces_from_world` on top, differentiated
     by autograd (a few batched ops, no recursion); the twin differentiates the torch recursion."""
-    if _twin(q, qd, qdd):
-        return dyn.body_forces(m, body_states(m, q, qd, qdd, base_acc))
-    if not _needs_grad(q, qd, qdd) and not inertia_requires_grad(m):
-        return forward_states(m, q, qd, qdd, base_acc, True)[1]
+    ins = _grad_inputs(q, qd, qdd, f_ext)
+    if _twin(*ins):
+        return dyn.body_forces(m, body_states(m, q, qd, qdd, base_acc), f_ext)
+    if not _needs_grad(*ins) and not inertia_requires_grad(m):
+        return forward_states(m, q, qd, qdd, base_acc, True, f_ext)[1]
     bs = body_kinematics(m, q, qd, qdd, base_acc)
-    f = dyn.inertial_forces(m, bs)
+    f = dyn.inertial_forces(m, bs, f_ext)
     return dyn.Forces(f, dyn.joint_forces_from_world(m, bs.R, bs.p, f))
 
 
@@ -322,33 +337,34 @@ def link_kinematics(m, q, qd, qdd):
     return link_states(m, body_kinematics(m, q, qd, qdd))
 
 
-def _dynamics(m, q, qd, qdd, base_acc, which="both"):
+def _dynamics(m, q, qd, qdd, base_acc, which="both", f_ext=None):
     """(tau, F_ex), differentiable in the active gradient mode."""
-    if _twin(q, qd, qdd):
+    if _twin(q, qd, qdd, *([] if f_ext is None else [f_ext])):
         bs = body_states(m, q, qd, qdd, base_acc)
-        fj = dyn.body_forces(m, bs).fj
+        fj = dyn.body_forces(m, bs, f_ext).fj
         return dyn.torques_from(m, fj), dyn.external_wrench_from(m, bs, fj)
     from .autograd import DynamicsFn
-    out = DynamicsFn.apply(q, qd, qdd, m, base_acc, which)
+    args = (q, qd, qdd, m, base_acc, which) + (() if f_ext is None else (f_ext,))
+    out = DynamicsFn.apply(*args)
     return out[0], out[1]
 
 
 @_linear_in_inertia(_torque_term)
-def rnea(m, q, qd, qdd, base_acc):
-    if not _needs_grad(q, qd, qdd):
+def rnea(m, q, qd, qdd, base_acc, f_ext=None):
+    if not _needs_grad(*_grad_inputs(q, qd, qdd, f_ext)):
         if uses_cpp(q) and hasattr(_cpp, "rnea"):
-            return _cpp.rnea(m, q, qd, qdd, base_acc)
+            return _cpp.rnea(m, q, qd, qdd, base_acc, f_ext)
         with torch.no_grad():
             bs = body_states(m, q, qd, qdd, base_acc)
-            return dyn.torques_from(m, dyn.body_forces(m, bs).fj)
-    return _dynamics(m, q, qd, qdd, base_acc, "tau")[0]
+            return dyn.torques_from(m, dyn.body_forces(m, bs, f_ext).fj)
+    return _dynamics(m, q, qd, qdd, base_acc, "tau", f_ext)[0]
 
 
 @_linear_in_inertia(_wrench_term)
-def external_wrench(m, q, qd, qdd, base_acc):
-    if not _needs_grad(q, qd, qdd) and uses_cpp(q) and hasattr(_cpp, "external_wrench"):
-        return _cpp.external_wrench(m, q, qd, qdd, base_acc)
-    return _dynamics(m, q, qd, qdd, base_acc, "wrench")[1]
+def external_wrench(m, q, qd, qdd, base_acc, f_ext=None):
+    if not _needs_grad(*_grad_inputs(q, qd, qdd, f_ext)) and uses_cpp(q) and hasattr(_cpp, "external_wrench"):
+        return _cpp.external_wrench(m, q, qd, qdd, base_acc, f_ext)
+    return _dynamics(m, q, qd, qdd, base_acc, "wrench", f_ext)[1]
 
 
 def center_of_mass(m, q, qd, qdd, with_vel, with_acc):
@@ -391,3 +407,178 @@ def regressor(m, q, qd, qdd, base_acc, kind):
         from .autograd import RegressorFn
         return RegressorFn.apply(q, qd, qdd, m, base_acc, kind)
     return regressor_values(m, q, qd, qdd, base_acc, kind)
+@_inertia_free
+def mass_matrix_values(m, q):
+    """M(q) without an autograd graph: the C++ CRBA, or the torch reference."""
+    if uses_cpp(q) and hasattr(_cpp, "mass_matrix"):
+        return _cpp.mass_matrix(m, q)
+    with torch.no_grad():
+        z = q.new_zeros(q.shape[:-1] + (m.nv,))
+        return dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q)))
+
+
+def mass_matrix_vjp(m, q, G):
+    """``d<G, M(q)>/dq`` (tangent, (..., nv)): ``M_ij = tau_i(q, 0, e_j)`` (no gravity), so the sum over j of
+    the inverse-dynamics VJPs at ``(q, 0, e_j)`` with cotangents ``G[:, j]``, batched over j."""
+    nv = m.nv
+    if nv == 0:
+        return q.new_zeros(q.shape)
+    batch = torch.broadcast_shapes(q.shape[:-1], G.shape[:-2])
+    qe = q.expand(batch + (q.shape[-1],)).unsqueeze(-2).expand(batch + (nv, q.shape[-1]))
+    eye = torch.eye(nv, dtype=q.dtype, device=q.device).expand(batch + (nv, nv))
+    gq = rnea_vjp(m, qe, torch.zeros_like(eye), eye, _zero_acc(qe), G.expand(batch + (nv, nv)).transpose(-1, -2),
+                  None)[0]
+    return gq.sum(-2)
+
+
+@_linear_in_inertia(_mass_matrix_term)
+def mass_matrix(m, q):
+    if not _needs_grad(q):
+        return mass_matrix_values(m, q)
+    if _twin(q):  # the autograd twin: autograd through the CRBA reference
+        z = q.new_zeros(q.shape[:-1] + (m.nv,))
+        return dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q)))
+    from .autograd import MassMatrixFn
+    return MassMatrixFn.apply(q, m)
+
+
+def mass_matrix_inverse(m, q):
+    """``M(q)^-1``, differentiable in the active gradient mode (w.r.t. the inertial parameters too:
+    ``d(M^-1) = -M^-1 dM M^-1``, ``dM = dH/dphi dphi``)."""
+    if inertia_requires_grad(m) and not _twin(q):
+        md, dphi = _split_inertia(m)
+        Minv = mass_matrix_inverse(md, q)
+        with torch.no_grad():
+            Mi, dH = Minv.detach(), _mass_matrix_term(md, q.detach())  # (..., nv, nv, nb, 10)
+        return Minv - Mi @ torch.einsum("...ijbk,bk->...ij", dH, dphi) @ Mi
+    if _twin(q):
+        z = q.new_zeros(q.shape[:-1] + (m.nv,))
+        return torch.linalg.inv(dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q))))
+    from .autograd import MassMatrixInverseFn
+    if not _needs_grad(q):
+        with torch.no_grad():
+            return MassMatrixInverseFn.forward(q, m)
+    return MassMatrixInverseFn.apply(q, m)
+
+
+# ---- forward dynamics ---------------------------------------------------------------------------------
+
+def _aba_cpp_ok(*ts) -> bool:
+    return uses_cpp(ts[0]) and _cpp_der_ok(*ts)
+
+
+def singular_bodies_error(m, fn: str, singular: torch.Tensor) -> None:
+    """Raise the error of a singular mass matrix naming the joints (and their links) whose articulated
+    pivot vanished; nothing when ``singular`` (nb,) is all False (or cannot be inspected: inside torch.func
+    transforms, and while torch.compile traces, as the non-finite checks of :mod:`.validation`)."""
+    if torch.compiler.is_compiling() or _wrapped(singular) or not bool(singular.any()):
+        return
+    bodies = [int(b) for b in singular.nonzero()[:, 0]]
+    names = []
+    for b in bodies:  # the joint and the named links it moves (its subtree)
+        links = [n for n, lb in zip(m.link_names, m.link_body) if b in m.ancestors[lb]]
+        more = f", ... ({len(links)} links)" if len(links) > 4 else ""
+        names.append(f"{m.body_joint_names[b]!r} (moving {', '.join(map(repr, links[:4])) or 'no named link'}{more})")
+    raise ValueError(
+        f"{fn}: the mass matrix of model {m.name!r} is singular: the articulated inertia along "
+        f"{'joint' if len(names) == 1 else 'joints'} {', '.join(names)} is zero (not above the rounding of "
+        "the inertia of the bodies it moves): massless leaf bodies, or a joint whose motion another joint "
+        "already provides; forward dynamics is undefined there. Give those links mass and inertia, or make "
+        "the joints fixed.")
+
+
+def aba(m, q, qd, tau, base_acc, f_ext=None, fn="forward_dynamics", save_factors=False):
+    """``qdd`` by the articulated-body algorithm, no autograd graph; raises on a singular mass matrix.
+
+    ``save_factors``: return ``(qdd, factors)``, with the factorisation of ``M(q)`` for :func:`minv_apply`
+    on the C++ path (None on the torch path, where the solve reruns the algorithm)."""
+    from .algorithms import forward_dynamics as fd
+    fac = None
+    if _aba_cpp_ok(q, qd, tau, f_ext):
+        qdd, singular, fac = _cppd.aba(m, q, qd, tau, base_acc, fd.pivot_thresholds(m), f_ext, save_factors)
+    else:
+        with torch.no_grad():
+            qdd, singular = fd.aba(m, q, qd, tau, base_acc, f_ext)
+    singular_bodies_error(m, fn, singular)
+    return (qdd, fac) if save_factors else qdd
+
+
+def minv_apply(m, q, x, fn="forward_dynamics", factors=None):
+    """``M(q)^-1 x`` (..., nv) in O(n): from the ``factors`` a C++ :func:`aba` saved at q when given (and
+    usable here), else by the articulated-body algorithm itself (qd = 0, no gravity, no f_ext)."""
+    if factors is not None and factors.numel() and _cpp_der_ok(q, x):
+        return _cppd.aba_solve(m, factors, x)
+    return aba(m, q, torch.zeros_like(x), x, _zero_acc(q), None, fn)
+
+
+def rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext=None):
+    """VJP of (tau, F_ex) at (q, qd, qdd[, f_ext]) w.r.t. (dq tangent, qd, qdd[, f_ext]) from the inputs:
+    the fused C++ kernel when it applies, else one torch forward pass and the reference VJP."""
+    if fused_dynamics_ok(q, qd, qdd, g_tau, g_F, f_ext):
+        return _cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext)
+    bs, fr = forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
+    out = dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+    return out if f_ext is None else tuple(out) + (f_ext_vjp(m, bs, g_tau, g_F),)
+
+
+def forward_dynamics(m, q, qd, tau, base_acc, f_ext=None):
+    """``qdd``, differentiable in the active gradient mode (analytic: ForwardDynamicsFn). W.r.t. inertial
+    parameters phi: ``ID(q, qd, FD; phi) = tau`` gives ``d qdd = -M^-1 Y(q, qd, qdd) dphi``."""
+    ins = (q, qd, tau) if f_ext is None else (q, qd, tau, f_ext)
+    if inertia_requires_grad(m) and not _twin(*ins):
+        md, dphi = _split_inertia(m)
+        qdd = forward_dynamics(md, q, qd, tau, base_acc, f_ext)
+        with torch.no_grad():
+            Y = _torque_term(md, q.detach(), qd.detach(), qdd.detach(), base_acc.detach())  # (..., nv, nb, 10)
+            Minv = mass_matrix_inverse(md, q.detach())
+        return qdd - torch.einsum("...ij,...jbk,bk->...i", Minv, Y, dphi)
+    if not _needs_grad(*ins):
+        return aba(m, q, qd, tau, base_acc, f_ext)
+    if _twin(*ins):
+        from .algorithms import forward_dynamics as fd
+        qdd, singular = fd.aba(m, q, qd, tau, base_acc, f_ext)
+        singular_bodies_error(m, "forward_dynamics", singular)
+        return qdd
+    from .autograd import ForwardDynamicsFn
+    return ForwardDynamicsFn.apply(q, qd, tau, m, base_acc, f_ext)[0]
+
+
+def mass_matrix_solve(m, M, B, alpha=1.0, with_inverse=False, fn="mass_matrix_inverse"):
+    """``(alpha M^-1 B, M^-1 or None)`` for blocks ``B`` (..., c, nv, k), no autograd graph: the sparse
+    LTDL factorisation (C++ on the CPU, the torch reference elsewhere); raises on a singular ``M``."""
+    from .algorithms import forward_dynamics as fd
+    thr = fd.pivot_thresholds(m)
+    if _cpp_der_ok(M, B):
+        X, Minv, singular = _cppd.mass_matrix_solve(m, M, B, thr, alpha, with_inverse)
+    else:
+        with torch.no_grad():
+            fac = fd.ltdl_factor(m, M, thr)
+            c, k = B.shape[-3], B.shape[-1]
+            parts = list(B.unbind(-3)) + ([torch.eye(m.nv, dtype=M.dtype, device=M.device).expand(
+                M.shape[:-2] + (m.nv, m.nv))] if with_inverse else [])
+            rhs = torch.cat(parts, -1) if parts else M.new_zeros(M.shape[:-1] + (0,))
+            sol = fd.ltdl_solve(m, fac, rhs)
+            X = (alpha * sol[..., :c * k]).reshape(sol.shape[:-1] + (c, k)).movedim(-2, -3)
+            Minv = sol[..., c * k:] if with_inverse else None
+            singular = ~torch.stack(fac[2], -1).reshape(-1, m.nv).all(0) if m.nv else M.new_zeros(0, dtype=torch.bool)
+    if not torch.compiler.is_compiling() and not _wrapped(singular) and bool(singular.any()):  # per dof -> body
+        body_flags = torch.zeros(m.nb, dtype=torch.bool)
+        body_flags[[m.dof_body[i] for i in singular.nonzero()[:, 0].tolist()]] = True
+        singular_bodies_error(m, fn, body_flags)
+    return X, Minv
+
+
+def aba_jacobians(m, q, qd, tau, base_acc, f_ext=None, fn="forward_dynamics_jacobians"):
+    """``J`` (..., 3, nv, nv): ``dqdd/dq`` (tangent), ``dqdd/dqd``, ``M^-1`` at ``qdd = FD(q, qd, tau)``, no
+    graph. C++: one fused kernel per sample; elsewhere: ABA, the torque Jacobians of the torch reference at
+    the solution, and the LTDL solves."""
+    from .algorithms import forward_dynamics as fd
+    if _aba_cpp_ok(q, qd, tau, f_ext):
+        J, singular = _cppd.aba_jacobians(m, q, qd, tau, base_acc, fd.pivot_thresholds(m), f_ext)
+        singular_bodies_error(m, fn, singular)
+        return J
+    qdd = aba(m, q, qd, tau, base_acc, f_ext, fn)
+    bs, fr = forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
+    dtau = dynamics_jacobians(m, bs, fr, qd)[0]
+    X, Minv = mass_matrix_solve(m, dtau[..., 2, :, :], dtau[..., :2, :, :], -1.0, True, fn)
+    return torch.cat((X, Minv.unsqueeze(-3)), -3)

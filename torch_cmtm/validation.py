@@ -9,7 +9,7 @@ import torch
 from ._compat import is_functorch_wrapped
 from .model import _PARAMS, Model
 
-__all__ = ["check_state", "model_for", "gravity_acc", "base_acc_row"]
+__all__ = ["check_state", "model_for", "gravity_acc", "base_acc_row", "check_f_ext"]
 
 
 def _compiling() -> bool:
@@ -53,34 +53,39 @@ def _as_tensor(name: str, x, like: Optional[torch.Tensor], default_dtype: torch.
 
 
 def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str] = ("q",),
-                check_finite: bool = True) -> Tuple[Model, torch.Tensor, Optional[torch.Tensor], Optional[torch.Tensor]]:
+                check_finite: bool = True, names: Sequence[str] = ("q", "qd", "qdd")
+                ) -> Tuple[Model, torch.Tensor, Optional[torch.Tensor], Optional[torch.Tensor]]:
     """Validate (q, qd, qdd) against ``model``; missing optional ones become zeros.
 
     Returns the model cast to the inputs' dtype/device and the three tensors (same batch shape).
+    ``names`` are the argument names errors use (e.g. ``("q", "qd", "tau")`` for forward dynamics);
+    ``need`` refers to the default names.
     """
     if not isinstance(model, Model):
         raise TypeError(f"{fn}: first argument must be a torch_cmtm.Model, got {type(model).__name__}")
+    label = dict(zip(("q", "qd", "qdd"), names))
     q = _as_tensor("q", q, None, model.dtype)
     vals = {"q": q, "qd": qd, "qdd": qdd}
     for k in ("qd", "qdd"):
         if vals[k] is None:
             if k in need:
-                raise TypeError(f"{fn}: {k} is required")
+                raise TypeError(f"{fn}: {label[k]} is required")
         else:
-            vals[k] = _as_tensor(k, vals[k], q, model.dtype)
+            vals[k] = _as_tensor(label[k], vals[k], q, model.dtype)
     sizes = {"q": model.nq, "qd": model.nv, "qdd": model.nv}
-    for k, x in vals.items():
+    for k0, x in vals.items():
         if x is None:
             continue
+        k = label[k0]
         if x.dtype not in (torch.float32, torch.float64):
             raise TypeError(f"{fn}: {k} must be float32 or float64, got {x.dtype}")
         if x.dtype != q.dtype:
             raise TypeError(f"{fn}: mixed dtypes: q is {q.dtype} but {k} is {x.dtype}")
         if x.device != q.device:
             raise ValueError(f"{fn}: mixed devices: q is on {q.device} but {k} is on {x.device}")
-        if x.dim() == 0 or x.shape[-1] != sizes[k]:
-            raise ValueError(f"{fn}: {k} has shape {tuple(x.shape)}, expected (..., {sizes[k]}) for model "
-                             f"{model.name!r} (n{'q' if k == 'q' else 'v'} = {sizes[k]})")
+        if x.dim() == 0 or x.shape[-1] != sizes[k0]:
+            raise ValueError(f"{fn}: {k} has shape {tuple(x.shape)}, expected (..., {sizes[k0]}) for model "
+                             f"{model.name!r} (n{'q' if k0 == 'q' else 'v'} = {sizes[k0]})")
         if x.shape[:-1] != q.shape[:-1]:
             raise ValueError(f"{fn}: batch shapes differ: q is {tuple(q.shape)}, {k} is {tuple(x.shape)}")
         if check_finite and not _wrapped(x) and not _all_finite(x):
@@ -111,3 +116,35 @@ def gravity_acc(model: Model, gravity, like: torch.Tensor) -> torch.Tensor:
     if not _wrapped(g) and not _all_finite(g):
         raise ValueError("gravity contains non-finite values")
     return torch.cat((-g, torch.zeros_like(g)), -1).expand(like.shape[:-1] + (6,))
+
+
+def check_f_ext(model: Model, fn: str, f_ext, like: torch.Tensor) -> Optional[torch.Tensor]:
+    """Validate external wrenches ``f_ext`` against ``model`` and the state ``like`` (q or qd).
+
+    ``f_ext`` is (..., nb, 6): one wrench per body (``model.nb`` bodies, fixed-joint-merged links in body
+    order), in the body frame, ``[force; moment]`` about the body origin. ``(nb, 6)`` (or any shape that
+    broadcasts to the batch) is shared by the batch. Returns None (no wrenches) or the tensor expanded to
+    ``like.shape[:-1] + (nb, 6)``.
+    """
+    if f_ext is None:
+        return None
+    f = _as_tensor("f_ext", f_ext, like, model.dtype)
+    if f.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{fn}: f_ext must be float32 or float64, got {f.dtype}")
+    if f.dtype != like.dtype:
+        raise TypeError(f"{fn}: mixed dtypes: q is {like.dtype} but f_ext is {f.dtype}")
+    if f.device != like.device:
+        raise ValueError(f"{fn}: mixed devices: q is on {like.device} but f_ext is on {f.device}")
+    want = like.shape[:-1] + (model.nb, 6)
+    if f.dim() < 2 or f.shape[-2:] != (model.nb, 6):
+        raise ValueError(f"{fn}: f_ext has shape {tuple(f.shape)}, expected (..., {model.nb}, 6) for model "
+                         f"{model.name!r} (one [force; moment] per body, nb = {model.nb})")
+    if not _wrapped(f) and not _all_finite(f):
+        raise ValueError(f"{fn}: f_ext contains non-finite values (NaN or inf)")
+    if f.shape == want:
+        return f
+    try:
+        return f.expand(want)
+    except RuntimeError as e:
+        raise ValueError(f"{fn}: f_ext of shape {tuple(f.shape)} does not broadcast to the batch shape "
+                         f"{tuple(like.shape[:-1])} of q") from e
