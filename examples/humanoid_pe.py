@@ -95,9 +95,11 @@ FOOT_CLEAR = 0.03                  # m, free foot above the floor
 CLEARANCE = 0.01                   # m, capsule distance on top of the mesh calibration
 KIND = "both"                      # the identification regressor: joint torques and the ground reaction
 COND_STRIDE = 20                   # the cost sees every 20th sample (5 Hz, 41 samples, 1558 rows)
+TEMPERATURE = 0.05                 # of the smooth condition number (log-sum-exp over the log singular values)
 MARGIN = 0.05                      # optimiser limits 5 % inside the true ones (ZMP, wrench, torque, speed)
 Q_MARGIN = 0.02                    # rad inside the position limits
 NOISE = dict(torque=0.5, force=2.0, moment=0.2, encoder_bits=18, cutoff=10.0)
+N_NOISE = 6                        # noise realisations of the identification
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -352,6 +354,17 @@ class Geometry:
         return z.amin(-1)
 
 
+_GEOMETRY = {}
+
+
+def geometry(model: tc.Model, robots: str, q_stand: np.ndarray, seed: int = 0) -> Geometry:
+    """:class:`Geometry` for this posture, cached per process (the tests run the example several times)."""
+    key = (robots, np.asarray(q_stand, dtype=np.float64).tobytes(), seed)
+    if key not in _GEOMETRY:
+        _GEOMETRY[key] = Geometry(model, robots, q_stand, seed=seed)
+    return _GEOMETRY[key]
+
+
 # ------------------------------------------------------------------------------------------------------
 # the optimisation problem
 class Problem:
@@ -377,6 +390,7 @@ class Problem:
         half = 0.5 * (model.upper - model.lower)
         self.position_scale = torch.cat((half, half))
         self.record = []  # (evaluation, smooth log cond per start, worst violation per start)
+        self.temperature = TEMPERATURE
         self.bar = None
 
     def set_control_points(self, ctrl):
@@ -412,7 +426,7 @@ class Problem:
     def log_condition(self, q, qd, qdd, smooth=True) -> torch.Tensor:
         s = slice(None, None, COND_STRIDE)
         c = tc.regressor_condition_number(self.model, q[:, s], qd[:, s], qdd[:, s], base=self.base, kind=KIND,
-                                          smooth=smooth)
+                                          smooth=smooth, temperature=self.temperature)
         return c if smooth else torch.log(c)
 
     def fun(self, with_cost: bool):
@@ -445,7 +459,38 @@ class Problem:
         return res
 
 
-def random_starts(q_stand: np.ndarray, model: tc.Model, batch: int, seed: int, amplitude: float = 1.0):
+def time_split(prob: "Problem", repeat: int = 3) -> dict:
+    """CPU seconds of one evaluation with its gradient, per part (each part evaluates the spline itself):
+    the spline alone; forward kinematics with the collision, floor and position constraints; inverse
+    dynamics with the ZMP, wrench, torque and velocity constraints; the condition number (regressor, QR, SVD
+    and their backward)."""
+    m, geom = prob.model, prob.geom
+
+    def kinematic(q, qd, qdd):
+        fk = tc.forward_kinematics(m, q)
+        ctx = C.Context(m, q)
+        return (geom.clearance(fk.R, fk.p).square().sum() + geom.foot_height(fk.R, fk.p, m).square().sum()
+                + prob.position.residual(ctx).square().sum())
+
+    def dynamic(q, qd, qdd):
+        ctx = C.Context(m, q, qd, qdd)
+        return sum(t.residual(ctx).square().sum() for t in (prob.zmp, prob.wrench, prob.torque, prob.velocity))
+
+    parts = {"spline": lambda q, qd, qdd: q.sum() + qd.sum() + qdd.sum(), "kinematics + collisions": kinematic,
+             "dynamics constraints": dynamic, "condition number": lambda q, qd, qdd: prob.log_condition(q, qd, qdd).sum()}
+    out = {}
+    for name, f in parts.items():
+        best = math.inf
+        for _ in range(repeat):
+            prob.spline.zero_grad()
+            c0 = time.process_time()
+            f(*prob.states()).backward()
+            best = min(best, time.process_time() - c0)
+        out[name] = best
+    return out
+
+
+def random_starts(q_stand: np.ndarray, model: tc.Model, batch: int, seed: int, amplitude: float = 0.3):
     """Random control points about the posture: normal, standard deviation ``amplitude`` times a quarter of
     each joint's range, at most 0.2 rad (the tied end blocks are reset to the posture by the spline)."""
     rng = np.random.default_rng(seed)
@@ -695,6 +740,14 @@ def measure(log, seed: int, noise=NOISE, rate: int = RATE):
     return tuple(np.ascontiguousarray(x[sel]) for x in (qf, qd, qdd, tf, Wf))
 
 
+def stacked_regressor(model, q, qd, qdd, kind=KIND) -> torch.Tensor:
+    """The regressor (..., rows, nb, 10) of ``kind``: ``"both"`` the joint torques then the ground reaction
+    (the row order of ``tc.identify_base_parameters``), ``"wrench"`` the ground reaction."""
+    x = [torch.as_tensor(v) for v in (q, qd, qdd)]
+    W = tc.external_wrench_regressor(model, *x)
+    return torch.cat((tc.joint_torque_regressor(model, *x), W), -3) if kind == "both" else W
+
+
 def identify(model, base, data, kind=KIND):
     """Least squares of the base parameters (``tc.identify_base_parameters``, unweighted: its conditioning is
     the one the trajectory was optimised for) from (q, qd, qdd, tau, wrench); ``kind="wrench"``: from the
@@ -703,25 +756,29 @@ def identify(model, base, data, kind=KIND):
     return tc.identify_base_parameters(model, q, qd, qdd, tau=None if kind == "wrench" else tau, wrench=W, base=base)
 
 
-def identification_errors(model, result, beta_true, validation):
-    """Parameter error (relative 2-norm, and per base parameter) and the prediction error of the joint
-    torques and the ground reaction of a validation data set (RMS, and relative to the RMS of the measured
-    signals' variation)."""
+def identification_errors(model, result, beta_true, validation, Y_plan):
+    """Errors of an identification result: the parameter error (relative 2-norm; per base parameter: the
+    median relative error and how many are within 10 %), the prediction of a validation data set (RMS per
+    channel group against its measurements; ``rel_prediction``: the residual norm relative to the measured
+    signals' variation, which includes the sensor noise), and ``rel_model``: the error the parameter error
+    alone causes on the validation motion's planned states (noise-free), ``|Y (beta_hat - beta)| / |Y beta -
+    mean|`` with ``Y_plan`` their base regressor (..., rows, n_base)."""
     q, qd, qdd, tau, W = (torch.as_tensor(x) for x in validation)
-    y = torch.cat((tau, W), -1).numpy() if result.kind == "both" else W.numpy()
-    pred = result.predict(model, q, qd, qdd).numpy()
-    r = y - pred
+    nt = model.nv if result.kind == "both" else 0
+    y = torch.cat((tau, W), -1).numpy() if nt else W.numpy()
+    r = y - result.predict(model, q, qd, qdd).numpy()
+    true = (Y_plan @ beta_true).numpy()
+    dev = (Y_plan @ (result.beta - beta_true)).numpy()
     err = (result.beta - beta_true).numpy()
     rel = np.abs(err) / np.maximum(np.abs(beta_true.numpy()), 1e-12)
-    nt = model.nv if result.kind == "both" else 0
-    dyn = y - y.mean(0)
     return dict(
-        kind=result.kind, cond=float(result.condition_number),
+        kind=result.kind, cond=float(result.condition_number), n_base=int(len(rel)),
         param_error=float(np.linalg.norm(err) / np.linalg.norm(beta_true.numpy())),
-        median_rel_error=float(np.median(rel)), within_10pct=int((rel < 0.1).sum()), n_base=int(len(rel)),
+        median_rel_error=float(np.median(rel)), within_10pct=float((rel < 0.1).sum()),
         rms_torque=float(np.sqrt((r[:, :nt] ** 2).mean())) if nt else math.nan,
         rms_force=float(np.sqrt((r[:, nt:nt + 3] ** 2).mean())), rms_moment=float(np.sqrt((r[:, nt + 3:] ** 2).mean())),
-        rel_prediction=float(np.linalg.norm(r) / np.linalg.norm(dyn)),
+        rel_prediction=float(np.linalg.norm(r) / np.linalg.norm(y - y.mean(0))),
+        rel_model=float(np.linalg.norm(dev) / np.linalg.norm(true - true.mean(0))),
     )
 
 
@@ -815,7 +872,7 @@ def save_figures(fig_dir, model, geom, t, q, qd, qdd, zmp, wrench, q0_states, hi
         for b in range(costs.shape[1]):
             ax.semilogy(off + np.arange(len(ev)), np.exp(costs[:, b]), lw=1, label=f"this run, start {b}")
     ax.set_xlabel("objective evaluation")
-    ax.set_ylabel("smooth condition number bound (10 Hz samples)")
+    ax.set_ylabel("smooth condition number bound (5 Hz samples)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title("Condition number over the iterations")
@@ -829,7 +886,7 @@ def save_figures(fig_dir, model, geom, t, q, qd, qdd, zmp, wrench, q0_states, hi
         ax.semilogy(s / s[0], label=f"{nm}: cond {s[0] / s[-1]:.3g}")
     ax.set_xlabel("index")
     ax.set_ylabel("singular value / largest")
-    ax.set_title("Singular values of the column-scaled base regressor (801 samples)")
+    ax.set_title("Singular values of the column-scaled base regressor (torques + ground reaction, 801 samples)", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
@@ -841,9 +898,7 @@ def save_figures(fig_dir, model, geom, t, q, qd, qdd, zmp, wrench, q0_states, hi
 def singular_values(model, base, q, qd, qdd) -> np.ndarray:
     """Singular values of the unit-column-scaled stacked base regressor (joint torques and ground reaction)."""
     with torch.no_grad():
-        x = [torch.as_tensor(v) for v in (q, qd, qdd)]
-        Y = torch.cat((tc.joint_torque_regressor(model, *x), tc.external_wrench_regressor(model, *x)), -3)
-        A = base.reduce(Y).reshape(-1, base.n_base)
+        A = base.reduce(stacked_regressor(model, q, qd, qdd)).reshape(-1, base.n_base)
         A = A / A.norm(dim=0)
         return torch.linalg.svdvals(A).numpy()
 
@@ -859,8 +914,8 @@ def run(argv=None) -> dict:
     ap.add_argument("--starts", type=int, default=4, help="random starts solved as one batch (>= 2)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--feasible-iters", type=int, default=60, help="L-BFGS iterations per outer step, stage 2")
-    ap.add_argument("--pe-iters", type=int, default=250, help="L-BFGS iterations per outer step, stage 3")
-    ap.add_argument("--pe-outer", type=int, default=4, help="penalty updates in stage 3")
+    ap.add_argument("--pe-iters", type=int, default=600, help="L-BFGS iterations per outer step, stage 3")
+    ap.add_argument("--pe-outer", type=int, default=3, help="penalty updates in stage 3")
     ap.add_argument("--polish-iters", type=int, default=8, help="L-BFGS iterations of the --quick polish (0: none)")
     ap.add_argument("--robots", default=None, help="example-robot-data's robots folder")
     ap.add_argument("--no-progress", action="store_true")
@@ -880,7 +935,7 @@ def run(argv=None) -> dict:
     base = tc.base_parameters(model, KIND)
     tick("base parameters", t0, c0)
     print(f"Talos re-rooted at {STANCE}: {model.nv} joints, {model.total_mass:.2f} kg; "
-          f"{base.n_base} base parameters of the ground-reaction regressor")
+          f"{base.n_base} base parameters of the joint-torque and ground-reaction regressor")
 
     t0, c0 = time.perf_counter(), time.process_time()
     history = None  # smooth condition number at every evaluation of the full run (the selected start)
@@ -893,7 +948,7 @@ def run(argv=None) -> dict:
         q_stand = standing_posture(model, half_sitting(model, robots))
     tick("posture", t0, c0)
     t0, c0 = time.perf_counter(), time.process_time()
-    geom = Geometry(model, robots, q_stand, seed=args.seed)
+    geom = geometry(model, robots, q_stand, seed=args.seed)
     tick("collision geometry", t0, c0)
     z = torch.zeros(model.nv, dtype=torch.float64)
     qs_t = torch.as_tensor(q_stand)
@@ -941,7 +996,10 @@ def run(argv=None) -> dict:
         ctrl_init = ctrl0_all[keep[best]]
         ctrl_val = ctrl0_all[keep[(best + 1) % len(keep)]]
         history = np.exp(torch.stack([r[1][best] for r in record if r[1] is not None]).numpy())
-        stats = dict(evals=len(record), outer=res.n_outer)
+        stats = dict(evals=len(record), outer=res.n_outer, split=time_split(prob), batch=len(keep))
+        split = stats["split"]
+        print(f"  one evaluation with its gradient, {len(keep)} starts x 801 samples, CPU s: " + ", ".join(
+            f"{k} {v:.3f}" for k, v in split.items()) + " (each part includes the spline)")
     elif args.polish_iters > 0:
         # polish: a short penalty run from the shipped solution
         prob = Problem(model, geom, q_stand, base, batch=1)
@@ -1018,34 +1076,47 @@ def run(argv=None) -> dict:
         print_verdict(verdicts[k][0], verdicts[k][1], f"\nMuJoCo, {k} trajectory (floating base, 1 kHz FF + PD):")
     mujoco_ok = all(all(v[1].values()) for v in verdicts.values())
 
-    # identification
+    # identification, over N_NOISE noise realisations of the sensors (the same three MuJoCo runs)
     t0, c0 = time.perf_counter(), time.process_time()
     phi = tc.inertial_parameters(model)
     base_w = tc.base_parameters(model, "wrench")
-    data = {k: measure(logs[k], seed=args.seed + i) for i, k in enumerate(("optimised", "initial", "validation"))}
-    ident = {}
-    for k in ("optimised", "initial"):
-        ident[k] = identification_errors(model, identify(model, base, data[k]), base.beta(phi), data["validation"])
-        ident[k + " (wrench only)"] = identification_errors(model, identify(model, base_w, data[k], "wrench"),
-                                                            base_w.beta(phi), data["validation"])
+    with torch.no_grad():
+        plan_val = states(P_val, t)
+        Y_plan = {b.kind: b.reduce(stacked_regressor(model, *plan_val, kind=b.kind)) for b in (base, base_w)}
+    runs = {k: [] for k in ("optimised", "initial", "optimised (wrench only)", "initial (wrench only)")}
+    for i in range(N_NOISE):
+        data = {k: measure(logs[k], seed=1000 * args.seed + 3 * i + j)
+                for j, k in enumerate(("optimised", "initial", "validation"))}
+        for k in ("optimised", "initial"):
+            runs[k].append(identification_errors(model, identify(model, base, data[k]), base.beta(phi),
+                                                 data["validation"], Y_plan[KIND]))
+            runs[k + " (wrench only)"].append(identification_errors(
+                model, identify(model, base_w, data[k], "wrench"), base_w.beta(phi), data["validation"],
+                Y_plan["wrench"]))
+    ident = {k: {m: float(np.median([e[m] for e in v])) if isinstance(v[0][m], float) else v[0][m] for m in v[0]}
+             for k, v in runs.items()}
+    better = sum(o["param_error"] < i["param_error"] for o, i in zip(runs["optimised"], runs["initial"]))
+    better_pred = sum(o["rel_model"] < i["rel_model"] for o, i in zip(runs["optimised"], runs["initial"]))
     tick("identification", t0, c0)
-    print(f"\nidentification from the MuJoCo runs (noise: joint torques {NOISE['torque']} Nm, ground reaction "
-          f"{NOISE['force']} N / {NOISE['moment']} Nm, {NOISE['encoder_bits']}-bit encoders; {NOISE['cutoff']:g} Hz "
-          "zero-phase filter; 100 Hz), validation on a third motion:")
-    print(f"  {'':26s} {'n_base':>6s} {'cond':>9s} {'|dbeta|/|beta|':>14s} {'median rel':>10s} {'<10 %':>6s} "
-          f"{'RMS tau':>8s} {'RMS F':>7s} {'RMS n':>7s} {'rel. pred.':>10s}")
+    print(f"\nidentification from the MuJoCo runs, medians over {N_NOISE} noise realisations (joint torques "
+          f"{NOISE['torque']} Nm, ground reaction {NOISE['force']} N / {NOISE['moment']} Nm, {NOISE['encoder_bits']}-bit "
+          f"encoders; {NOISE['cutoff']:g} Hz zero-phase filter; 100 Hz); prediction of a third motion:")
+    print(f"  {'':24s} {'cond':>8s} {'|dbeta|/|beta|':>14s} {'median rel':>10s} {'<10 %':>6s} "
+          f"{'RMS tau':>8s} {'RMS F':>6s} {'RMS n':>6s} {'pred.':>6s} {'model':>7s}")
     for k, e in ident.items():
-        print(f"  {k:26s} {e['n_base']:6d} {e['cond']:9.4g} {e['param_error']:14.4g} {e['median_rel_error']:10.3g} "
-              f"{e['within_10pct']:6d} {e['rms_torque']:8.3g} {e['rms_force']:7.3g} {e['rms_moment']:7.3g} "
-              f"{e['rel_prediction']:10.3g}")
+        print(f"  {k:24s} {e['cond']:8.4g} {e['param_error']:14.4g} {e['median_rel_error']:10.3g} "
+              f"{e['within_10pct']:6g} {e['rms_torque']:8.3g} {e['rms_force']:6.3g} {e['rms_moment']:6.3g} "
+              f"{e['rel_prediction']:6.3g} {e['rel_model']:7.3g}")
+    print("  (RMS of the validation residuals in Nm, N, Nm; pred.: residual / signal variation, sensor noise included; "
+          "model: the validation error of the parameter error alone, noise-free)")
     gain = {m: ident["initial"][m] / ident["optimised"][m]
-            for m in ("param_error", "median_rel_error", "rms_torque", "rms_force", "rms_moment", "rel_prediction")}
+            for m in ("param_error", "median_rel_error", "rel_prediction", "rel_model")}
     print("  optimised vs initial (joint torques + ground reaction): parameter error "
-          f"{gain['param_error']:.2f}x lower (median per parameter {gain['median_rel_error']:.2f}x), validation "
-          f"prediction error {gain['rel_prediction']:.2f}x lower (torques {gain['rms_torque']:.2f}x, forces "
-          f"{gain['rms_force']:.2f}x, moments {gain['rms_moment']:.2f}x)")
+          f"{gain['param_error']:.2f}x lower (median per parameter {gain['median_rel_error']:.2f}x; lower in {better} of "
+          f"{N_NOISE} realisations); validation error of the parameters {gain['rel_model']:.2f}x lower (in "
+          f"{better_pred} of {N_NOISE}), with the sensor noise {gain['rel_prediction']:.2f}x")
     out.update(mujoco_ok=mujoco_ok, verdicts={k: (v[0], v[1]) for k, v in verdicts.items()}, ident=ident,
-               gain=gain, logs=logs, mj_zmp=verdicts["optimised"][2]["zmp"])
+               ident_runs=runs, better=(better, better_pred), gain=gain, logs=logs, mj_zmp=verdicts["optimised"][2]["zmp"])
 
     t0, c0 = time.perf_counter(), time.process_time()
     with torch.no_grad():
@@ -1074,7 +1145,8 @@ def main(argv=None) -> int:
     if not out.get("mujoco_ok", False):
         print("MuJoCo validation failed")
         return 2
-    if not out["ident"]["optimised"]["param_error"] < out["ident"]["initial"]["param_error"]:
+    o, i = out["ident"]["optimised"], out["ident"]["initial"]
+    if not (o["param_error"] < i["param_error"] and o["rel_model"] < i["rel_model"]):
         print("the optimised trajectory does not identify better than the initial one")
         return 3
     return 0
