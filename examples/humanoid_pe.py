@@ -22,18 +22,25 @@ Problem (as in the seed):
   over 8 s with 24 control points, starting and ending at rest (zero velocity and acceleration) in a
   standing-on-one-leg posture computed first (CoM over the sole centre, so the static ZMP is there; free
   sole 10 cm above the floor and level; pelvis upright; close to the SRDF's half-sitting).
-- Cost: the condition number of the stacked base-parameter regressor of the ground reaction
-  (``tc.regressor_condition_number(kind="wrench")``, columns scaled to unit norm, its smooth log-sum-exp
-  variant in the optimiser). The regressor is the base-link one of the seed's reference [4]: it needs no
-  joint torque sensing (a force plate, or Talos' ankle force/torque sensor with the foot's known weight),
-  and for this model it identifies every base parameter the joint torques would: 225 base parameters for
-  the wrench rows, 220 for the torque rows, 225 for both together (``tc.base_parameters``).
+- Cost: the condition number of the stacked base-parameter regressor of the joint torques and the ground
+  reaction (``tc.regressor_condition_number(kind="both")``, columns scaled to unit norm; its smooth
+  log-sum-exp variant at temperature 0.05 in the optimiser, on every 20th sample: 41 samples, 1558 rows for
+  225 base parameters). Why not the base-link regressor of the seed's reference [4] (the ground reaction
+  alone, no joint torque sensing)? It has the same 225 base parameters here (``tc.base_parameters``: 225
+  for the wrench rows, 220 for the torque rows, 225 for both), but on one-leg motions within these limits
+  its condition number stays at 2e4-1e5 (the inertias of the small distal bodies are nearly collinear in
+  the ground reaction), and least squares on it fails even from noise-free MuJoCo data (parameter errors
+  of several hundred per cent). With Talos' joint torque sensing (it is a torque-controlled humanoid) the
+  stacked regressor starts near 600 and the optimiser halves that. The example reports the wrench-only
+  identification beside the other.
 - Constraints on every one of the 801 samples (100 Hz): ZMP within +-4 cm (x, front) and +-1 cm (y,
   lateral) of the sole centre; |F_x|, |F_y| <= 20 N and |n_z| <= 4 Nm of the ground reaction; the
   URDF's joint position, velocity and torque limits; no self-collision between the free leg and the
-  stance leg, the arms and the torso/pelvis, the arms and the thighs (capsules fitted to the links'
-  collision meshes, boxes for the torso and the pelvis; closed-form distances in torch); the free foot
-  at least 3 cm above the floor. Each group is scaled as ``g / limit - 1`` for ``torch_cmtm.optim``.
+  stance leg, the arms and the torso/pelvis, the forearms and hands and the thighs (capsules fitted to the
+  limbs' collision meshes, capsules covering the torso's and the pelvis' oriented bounding boxes, calibrated
+  against the meshes in the standing posture; closed-form distances in torch; the meshes themselves are
+  checked at the end with python-fcl); the free sole at least 3 cm above the floor. Each group is scaled
+  as ``g / limit - 1`` for ``torch_cmtm.optim``.
 - Gradients are analytic throughout: the ZMP, wrench and torque Jacobians through the library's
   Functions (Eqs. 25-42), the cost through the regressor's Function.
 
@@ -45,18 +52,18 @@ exits non-zero without saving.
 
 Validation: MuJoCo simulates the floating-base robot read from the same URDF (meshes stripped; box soles
 and a floor added; joint damping and friction of the URDF zeroed, as rigid-body inverse dynamics has
-none) from the planned initial state on the stance foot, with feed-forward torques from
-``tc.inverse_dynamics`` plus joint PD tracking at 1 kHz (0.5 ms physics steps). Asserted: the base height
-stays within 2 cm of the plan, the stance foot slips < 5 mm and tilts < 1 degree, the ZMP of MuJoCo's
-contact forces stays inside the sole, the free foot never touches the floor.
+none; stiff sole contacts, see :func:`mujoco_model`) from the planned initial state on the stance foot,
+with feed-forward torques from ``tc.inverse_dynamics`` plus joint PD tracking at 1 kHz (0.25 ms physics
+steps). Asserted: the base height stays within 2 cm of the plan, the stance foot slips < 5 mm and tilts
+< 1 degree, the ZMP of MuJoCo's contact forces stays inside the sole, the free foot never touches the floor.
 
-Identification: from each MuJoCo run (the optimised and the initial trajectory), the measured ground
-reaction and joint angles with sensor noise (force/torque sensor: 2 N and 0.2 Nm white noise at 1 kHz;
-encoders: 18-bit quantisation), zero-phase low-pass filtered at 10 Hz (joint angles and wrench alike:
-Gautier's parallel filtering), velocities and accelerations by central differences, decimated to
-100 Hz; ``tc.identify_base_parameters`` gives the base parameters, compared with the URDF's (the true
-values in MuJoCo) and by predicting the ground reaction of a separate validation motion (another
-feasible start) in MuJoCo.
+Identification: from each MuJoCo run (the optimised and the initial trajectory) the joint angles, joint
+torques and ground reaction with sensor noise (joint torque sensors 0.5 Nm, force/torque sensor 2 N and
+0.2 Nm, white at 1 kHz; 18-bit encoders), zero-phase low-pass filtered at 10 Hz (every channel alike:
+Gautier's parallel filtering), velocities and accelerations by central differences, decimated to 100 Hz;
+``tc.identify_base_parameters`` (ordinary least squares, the conditioning the trajectory was optimised
+for) gives the base parameters, compared with the URDF's (MuJoCo's true values) and by predicting a
+separate validation motion (another feasible start) run in MuJoCo; medians over 6 noise realisations.
 
     python examples/humanoid_pe.py --out pe.npz --fig-dir figs
     python examples/humanoid_pe.py --quick --out pe.npz    # polish the shipped solution (examples/data)
@@ -64,7 +71,6 @@ feasible start) in MuJoCo.
 from __future__ import annotations
 
 import argparse
-import glob
 import math
 import os
 import re
@@ -283,8 +289,8 @@ class Geometry:
         rng = np.random.default_rng(seed)
         self.link_pairs = collision_pairs()
         links = sorted({n for p in self.link_pairs for n in p})
-        self.capsules = {n: box_capsules(obb(geo[n][0].vertices)) if n in BODY else [fit_capsule(geo[n][0].vertices, rng)]
-                         for n in links}
+        self.capsules = {n: box_capsules(obb(geo[n][0].vertices)) if n in BODY
+                         else [fit_capsule(geo[n][0].vertices, rng)] for n in links}
         caps, owner = [], []
         for n in links:
             for c in self.capsules[n]:
@@ -477,7 +483,8 @@ def time_split(prob: "Problem", repeat: int = 3) -> dict:
         return sum(t.residual(ctx).square().sum() for t in (prob.zmp, prob.wrench, prob.torque, prob.velocity))
 
     parts = {"spline": lambda q, qd, qdd: q.sum() + qd.sum() + qdd.sum(), "kinematics + collisions": kinematic,
-             "dynamics constraints": dynamic, "condition number": lambda q, qd, qdd: prob.log_condition(q, qd, qdd).sum()}
+             "dynamics constraints": dynamic,
+             "condition number": lambda q, qd, qdd: prob.log_condition(q, qd, qdd).sum()}
     out = {}
     for name, f in parts.items():
         best = math.inf
@@ -587,7 +594,8 @@ def simulate(mj, model: tc.Model, spline_states, control_dt: float = 1e-3, settl
     """Run the trajectory in MuJoCo: feed-forward ``tc.inverse_dynamics`` torques plus PD tracking, both
     updated at 1 kHz (zero-order hold over the physics steps), after ``settle`` s standing still in the
     initial posture (the robot starts touching the floor and settles into MuJoCo's soft contact).
-    ``spline_states(t)`` gives (q, qd, qdd) of the plan at times t. Returns the 1 kHz log: t, the joint angles, velocities, accelerations (MuJoCo's),
+    ``spline_states(t)`` gives (q, qd, qdd) of the plan at times t. Returns the 1 kHz log: t, the joint
+    angles, velocities, accelerations (MuJoCo's), actuator torques,
     the stance ground reaction (world frame about the origin, from the contact forces), base position,
     stance-foot pose, the free foot's contact count."""
     import mujoco
@@ -615,9 +623,9 @@ def simulate(mj, model: tc.Model, spline_states, control_dt: float = 1e-3, settl
     stance_geom, swing_geom, floor = (mj.geom(nm).id for nm in (STANCE_FOOT + "_sole", SWING_FOOT + "_sole", "floor"))
     foot = mj.body(STANCE_FOOT).id
     base = mj.body("base_link").id
-    log = {k: np.zeros((N + 1,) + s) for k, s in (("q", (n,)), ("qd", (n,)), ("qdd", (n,)), ("tau", (n,)), ("wrench", (6,)),
-                                                   ("base", (3,)), ("foot_p", (3,)), ("foot_R", (3, 3)),
-                                                   ("swing_contacts", ()))}
+    shapes = (("q", (n,)), ("qd", (n,)), ("qdd", (n,)), ("tau", (n,)), ("wrench", (6,)), ("base", (3,)),
+              ("foot_p", (3,)), ("foot_R", (3, 3)), ("swing_contacts", ()))
+    log = {k: np.zeros((N + 1,) + s) for k, s in shapes}
     f6 = np.zeros(6)
 
     def contact_wrench():
@@ -695,7 +703,8 @@ def mujoco_verdict(model, geom, log, planned_base, planned_zmp):
         ("stance foot tilt, max [deg]", float(tilt.max()), 1.0, "<"),
         ("ZMP (contact forces) inside the sole, min margin [cm]", 100 * float(inside.min()), 0.0, ">"),
         ("free foot contacts with the floor", float(log["swing_contacts"].max()), 0.0, "<="),
-        ("ZMP (contact forces) |x|, |y| max [cm]", 100 * float(np.abs(z[:, 0]).max()), 100 * float(np.abs(z[:, 1]).max()), "info"),
+        ("ZMP (contact forces) |x|, |y| max [cm]", 100 * float(np.abs(z[:, 0]).max()),
+         100 * float(np.abs(z[:, 1]).max()), "info"),
         ("ZMP MuJoCo - plan, max [cm]", 100 * float(np.abs(z[::10] - planned_zmp).max()), math.nan, "info"),
         ("joint tracking error, max [rad]", float(track), math.nan, "info"),
     ]
@@ -807,8 +816,8 @@ def save_figures(fig_dir, model, geom, t, q, qd, qdd, zmp, wrench, q0_states, hi
         i = int(np.argmin(np.abs(t - tk)))
         for row, (ax, h) in enumerate(((axes[0, k], 1), (axes[1, k], 0))):
             for a, b in bones + extra:
-                ax.plot(P[i, [a, b], h], P[i, [a, b], 2], "-", color="C0" if "left" not in model.link_names[b] else "C3",
-                        lw=2)
+                color = "C3" if "left" in model.link_names[b] else "C0"
+                ax.plot(P[i, [a, b], h], P[i, [a, b], 2], "-", color=color, lw=2)
             ax.plot([-0.3, 0.3], [0, 0], color="0.4", lw=1)
             ax.set_aspect("equal")
             ax.set_xlim(-0.45, 0.45)
@@ -886,7 +895,8 @@ def save_figures(fig_dir, model, geom, t, q, qd, qdd, zmp, wrench, q0_states, hi
         ax.semilogy(s / s[0], label=f"{nm}: cond {s[0] / s[-1]:.3g}")
     ax.set_xlabel("index")
     ax.set_ylabel("singular value / largest")
-    ax.set_title("Singular values of the column-scaled base regressor (torques + ground reaction, 801 samples)", fontsize=10)
+    ax.set_title("Singular values of the column-scaled base regressor (torques + ground reaction, 801 samples)",
+                 fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
@@ -960,7 +970,8 @@ def run(argv=None) -> dict:
     record = []
     if not args.quick:
         if args.starts < 2:
-            raise SystemExit("humanoid_pe: --starts must be >= 2 (one start's initial trajectory is the validation motion)")
+            raise SystemExit("humanoid_pe: --starts must be >= 2 (one start's initial trajectory is the validation "
+                             "motion)")
         prob = Problem(model, geom, q_stand, base, batch=args.starts)
         prob.set_control_points(random_starts(q_stand, model, args.starts, args.seed))
         print(f"stage 2: {args.starts} random starts made feasible (penalty + L-BFGS, no cost)", flush=True)
@@ -1099,8 +1110,9 @@ def run(argv=None) -> dict:
     better_pred = sum(o["rel_model"] < i["rel_model"] for o, i in zip(runs["optimised"], runs["initial"]))
     tick("identification", t0, c0)
     print(f"\nidentification from the MuJoCo runs, medians over {N_NOISE} noise realisations (joint torques "
-          f"{NOISE['torque']} Nm, ground reaction {NOISE['force']} N / {NOISE['moment']} Nm, {NOISE['encoder_bits']}-bit "
-          f"encoders; {NOISE['cutoff']:g} Hz zero-phase filter; 100 Hz); prediction of a third motion:")
+          f"{NOISE['torque']} Nm, ground reaction {NOISE['force']} N / {NOISE['moment']} Nm, "
+          f"{NOISE['encoder_bits']}-bit encoders; {NOISE['cutoff']:g} Hz zero-phase filter; 100 Hz); prediction of a "
+          "third motion:")
     print(f"  {'':24s} {'cond':>8s} {'|dbeta|/|beta|':>14s} {'median rel':>10s} {'<10 %':>6s} "
           f"{'RMS tau':>8s} {'RMS F':>6s} {'RMS n':>6s} {'pred.':>6s} {'model':>7s}")
     for k, e in ident.items():
@@ -1112,11 +1124,12 @@ def run(argv=None) -> dict:
     gain = {m: ident["initial"][m] / ident["optimised"][m]
             for m in ("param_error", "median_rel_error", "rel_prediction", "rel_model")}
     print("  optimised vs initial (joint torques + ground reaction): parameter error "
-          f"{gain['param_error']:.2f}x lower (median per parameter {gain['median_rel_error']:.2f}x; lower in {better} of "
-          f"{N_NOISE} realisations); validation error of the parameters {gain['rel_model']:.2f}x lower (in "
+          f"{gain['param_error']:.2f}x lower (median per parameter {gain['median_rel_error']:.2f}x; lower in "
+          f"{better} of {N_NOISE} realisations); validation error of the parameters {gain['rel_model']:.2f}x lower (in "
           f"{better_pred} of {N_NOISE}), with the sensor noise {gain['rel_prediction']:.2f}x")
     out.update(mujoco_ok=mujoco_ok, verdicts={k: (v[0], v[1]) for k, v in verdicts.items()}, ident=ident,
-               ident_runs=runs, better=(better, better_pred), gain=gain, logs=logs, mj_zmp=verdicts["optimised"][2]["zmp"])
+               ident_runs=runs, better=(better, better_pred), gain=gain, logs=logs,
+               mj_zmp=verdicts["optimised"][2]["zmp"])
 
     t0, c0 = time.perf_counter(), time.process_time()
     with torch.no_grad():

@@ -70,17 +70,25 @@ def test_segment_distance_matches_library_and_sampling():
     assert torch.autograd.gradcheck(hp.segment_distance, x)
 
 
-def test_box_capsules_cover_the_box_core():
-    box = tc.costs.Box([0.1, -0.2, 0.3], [0.15, 0.23, 0.22], tc.so3.exp(torch.tensor([0.3, -0.2, 0.5],
-                                                                                        dtype=torch.float64)).numpy())
+def test_box_capsules_inside_the_box_and_cover_its_bulk():
+    """The torso and pelvis capsules lie inside their box and fill two thirds of a near-cubic one (its edges
+    are rounded off: the example calibrates each pair against the meshes and checks the meshes at the end)."""
+    R = tc.so3.exp(torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)).numpy()
+    box = tc.costs.Box([0.1, -0.2, 0.3], [0.15, 0.23, 0.22], R)
     caps = hp.box_capsules(box)
+    assert len(caps) == 2 and all(abs(c.radius - 0.15) < 1e-12 for c in caps)
     rng = np.random.default_rng(0)
-    # every point of the box shrunk to 80 % in the capsule axis direction lies in a capsule
-    u = rng.uniform(-1, 1, (5000, 3)) * np.asarray(box.half_extents) * np.array([1.0, 0.8, 1.0])
-    pts = torch.as_tensor(box.center + u @ box.R.T)
-    inside = torch.stack([c.signed_distance(pts) <= 1e-12 for c in caps]).any(0)
-    assert bool(inside.all())
-    assert all(abs(c.radius - 0.15) < 1e-12 for c in caps)
+    u = rng.uniform(-1, 1, (20000, 3)) * np.asarray(box.half_extents)
+    pts = torch.as_tensor(box.center + u @ R.T)
+    inside = torch.stack([c.signed_distance(pts) <= 0 for c in caps]).any(0)
+    assert 0.65 < float(inside.double().mean()) < 0.7
+    # every capsule lies inside the box: the box's signed distance of points on the capsules' surfaces <= 0
+    for c in caps:
+        d = rng.standard_normal((2000, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        s_ = rng.uniform(0, 1, (2000, 1))
+        surf = c.p0 + s_ * (c.p1 - c.p0) + c.radius * d
+        assert float(box.signed_distance(torch.as_tensor(surf)).max()) <= 1e-12
 
 
 def test_standing_posture(model, robots):
@@ -146,7 +154,7 @@ def test_mujoco_model_matches(model, robots):
     """The MuJoCo model: same mass; at rest in the standing posture its contact forces carry the weight,
     equal to tc.external_wrench's static ground reaction."""
     qs = np.load(hp.SOLUTION_PATH)["q_stand"]
-    geom = hp.Geometry(model, robots, qs)
+    geom = hp.geometry(model, robots, qs)
     mj = hp.mujoco_model(model, robots, geom, qs)
     assert abs(float(mj.body_subtreemass[0]) - model.total_mass) < 1e-9
     const = lambda tt: tuple(torch.as_tensor(qs).expand(len(tt), -1) if k == 0 else  # noqa: E731
@@ -164,14 +172,16 @@ def test_measure_recovers_derivatives():
     t = np.arange(8001) * 1e-3
     q = np.stack([0.3 * np.sin(2 * np.pi * 0.5 * t), 0.2 * np.cos(2 * np.pi * 1.1 * t)], -1)
     qd = np.stack([0.3 * np.pi * np.cos(2 * np.pi * 0.5 * t), -0.2 * 2.2 * np.pi * np.sin(2 * np.pi * 1.1 * t)], -1)
-    qdd = np.stack([-0.3 * np.pi ** 2 * np.sin(2 * np.pi * 0.5 * t), -0.2 * (2.2 * np.pi) ** 2 * np.cos(2 * np.pi * 1.1 * t)], -1)
-    log = dict(t=t, q=q, wrench=np.zeros((len(t), 6)))
-    qm, qdm, qddm, W = hp.measure(log, seed=0)
+    qdd = np.stack([-0.3 * np.pi ** 2 * np.sin(2 * np.pi * 0.5 * t),
+                    -0.2 * (2.2 * np.pi) ** 2 * np.cos(2 * np.pi * 1.1 * t)], -1)
+    log = dict(t=t, q=q, tau=np.zeros((len(t), 2)), wrench=np.zeros((len(t), 6)))
+    qm, qdm, qddm, tau, W = hp.measure(log, seed=0)
     mid = slice(50, -50)  # away from the filter's end transients
     assert np.abs(qm - q[::10])[mid].max() < 1e-4
     assert np.abs(qdm - qd[::10])[mid].max() < 2e-3
     assert np.abs(qddm - qdd[::10])[mid].max() < 5e-2
-    assert 0.1 < W.std(0)[0] / hp.NOISE["force"] < 0.4  # white noise reduced by the 10 Hz filter
+    # white noise reduced by the 10 Hz filter: sqrt(10 Hz / 500 Hz) = 0.14 of its standard deviation
+    assert 0.08 < W.std(0)[0] / hp.NOISE["force"] < 0.3 and 0.08 < tau.std(0)[0] / hp.NOISE["torque"] < 0.3
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -311,12 +321,20 @@ def test_quick_run_mujoco_verdict(quick_run, model):
 
 
 def test_quick_run_identifies_better(quick_run):
+    """The optimised trajectory's regressor is better conditioned, and the base parameters identified from its
+    MuJoCo run are closer to the URDF's and predict the validation motion better, in (nearly) every noise
+    realisation; the ground reaction alone (the seed's reference [4]) does not identify these 225 base
+    parameters (condition number > 1e4)."""
     out, _ = quick_run
     o, i = out["ident"]["optimised"], out["ident"]["initial"]
-    assert out["cond"]["optimised"] < out["cond"]["initial"]
-    assert o["cond"] < i["cond"]
-    assert o["param_error"] < i["param_error"]
-    assert o["rms_force"] < i["rms_force"] and o["rms_moment"] < i["rms_moment"]
+    assert out["cond"]["optimised"] < 0.7 * out["cond"]["initial"]
+    assert o["cond"] < i["cond"] and abs(o["cond"] / out["cond"]["optimised"] - 1) < 0.1
+    assert o["param_error"] < i["param_error"] and o["rel_model"] < i["rel_model"]
+    n = hp.N_NOISE
+    better_params, better_model = out["better"]
+    assert better_params >= n - 1 and better_model >= n - 1
+    assert o["param_error"] < 0.2 and o["rel_model"] < 0.1
+    assert out["ident"]["optimised (wrench only)"]["cond"] > 1e4
 
 
 def test_infeasible_solution_is_reported_and_not_saved(tmp_path, capsys):
