@@ -260,15 +260,14 @@ def test_non_contiguous_inputs():
     compare(all_outputs(m, q, qd, qdd, ba, _cpp), all_outputs(m, qc, qdc, qddc, bac, None), TOL[torch.float64])
 
 
-def test_threads_identical():
-    m = get_model("talos")
-    q, qd, qdd, ba = random_state(m, (64,), torch.float64, seed=8)
+def assert_bitwise_across_threads(outputs):
+    """``outputs()`` (a dict of tensors or tuples of tensors) is bitwise the same on 1 and 2 threads."""
     old = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        one = all_outputs(m, q, qd, qdd, ba, _cpp)
+        one = outputs()
         torch.set_num_threads(2)
-        two = all_outputs(m, q, qd, qdd, ba, _cpp)
+        two = outputs()
     finally:
         torch.set_num_threads(old)
     for k in one:
@@ -276,6 +275,12 @@ def test_threads_identical():
         ys = two[k] if isinstance(two[k], tuple) else (two[k],)
         for x, y in zip(xs, ys):
             assert torch.equal(x, y), k
+
+
+def test_threads_identical():
+    m = get_model("talos")
+    q, qd, qdd, ba = random_state(m, (64,), torch.float64, seed=8)
+    assert_bitwise_across_threads(lambda: all_outputs(m, q, qd, qdd, ba, _cpp))
 
 
 def test_rnea_matches_pinocchio():
@@ -588,19 +593,7 @@ def test_lanes_threads_bitwise():
     N = 37
     q, qd, qdd, ba = random_state(m, (N,), torch.float64, seed=13)
     g = lane_cotangents(m, N, torch.float64, 13)
-    old = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        one = lane_kernels(m, q, qd, qdd, ba, g)
-        torch.set_num_threads(2)
-        two = lane_kernels(m, q, qd, qdd, ba, g)
-    finally:
-        torch.set_num_threads(old)
-    for k in one:
-        xs = one[k] if isinstance(one[k], tuple) else (one[k],)
-        ys = two[k] if isinstance(two[k], tuple) else (two[k],)
-        for x, y in zip(xs, ys):
-            assert torch.equal(x, y), k
+    assert_bitwise_across_threads(lambda: lane_kernels(m, q, qd, qdd, ba, g))
 
 
 def test_lane_sincos_accuracy():

@@ -210,8 +210,10 @@ def test_quick_run_outputs(quick_run, model):
     for q, qd, qdd in ((z["q"], z["qd"], z["qdd"]), (z["q0"], z["qd0"], z["qdd0"])):
         assert np.abs(q[[0, -1]] - qs).max() < 1e-12  # start and end in the standing posture, at rest
         assert np.abs(qd[[0, -1]]).max() < 1e-10 and np.abs(qdd[[0, -1]]).max() < 1e-9
-    # the motion is substantial: the optimised trajectory moves every joint group
-    assert np.ptp(z["q"], axis=0).max() > 0.3
+    # the motion is substantial: every joint of the optimised trajectory moves (the shipped solution: at least
+    # 0.039 rad peak to peak, median 0.15 rad, within the ZMP and friction limits of a 90 kg robot)
+    span = np.ptp(z["q"], axis=0)
+    assert span.min() > 0.02 and np.median(span) > 0.1
     for f in ("snapshots", "zmp", "wrench", "condition_number", "singular_values"):
         assert (d / "figs" / f"{f}.png").exists()
 

@@ -270,8 +270,9 @@ def _phi_case(name):
 
 @pytest.mark.parametrize("name", ["tree2", "panda"])
 def test_gradcheck_wrt_parameters(name):
-    """tau, F_ex, ZMP, CoM (with its rates), the mass matrix, bias forces and joint forces of
-    ``model.with_inertial_parameters(phi)`` are differentiable w.r.t. phi (and jointly with q)."""
+    """tau, F_ex, ZMP, CoM (with its rates), the mass matrix, bias forces and joint forces (with and without
+    external wrenches) of ``model.with_inertial_parameters(phi)`` are differentiable w.r.t. phi (and jointly
+    with q)."""
     m, q, qd, qdd, phi = _phi_case(name)
     fns = {
         "tau": lambda mm, a: tc.inverse_dynamics(mm, a, qd, qdd),
@@ -281,7 +282,10 @@ def test_gradcheck_wrt_parameters(name):
         "M": lambda mm, a: tc.mass_matrix(mm, a),
         "nle": lambda mm, a: tc.bias_forces(mm, a, qd),
         "joint_forces": lambda mm, a: torch.cat(tc.joint_forces(mm, a, qd, qdd), -1),
+        "tau_fext": lambda mm, a: tc.inverse_dynamics(mm, a, qd, qdd, f_ext=f_ext),
+        "joint_forces_fext": lambda mm, a: torch.cat(tc.joint_forces(mm, a, qd, qdd, f_ext=f_ext), -1),
     }
+    f_ext = 0.5 * torch.randn(q.shape[:-1] + (m.nb, 6), dtype=torch.float64, generator=torch.Generator().manual_seed(5))
     for key, f in fns.items():
         p = phi.clone().requires_grad_()
         assert torch.autograd.gradcheck(lambda x: f(m.with_inertial_parameters(x), q), (p,), eps=1e-6, atol=1e-8,
@@ -290,6 +294,39 @@ def test_gradcheck_wrt_parameters(name):
         a = q.clone().requires_grad_()
         assert torch.autograd.gradcheck(lambda x, y: f(m.with_inertial_parameters(x), y), (p, a), eps=1e-6,
                                         atol=1e-8, rtol=1e-6), key + " (phi, q)"
+
+
+@pytest.mark.parametrize("name", ["tree2", "panda", "talos"])
+def test_forward_dynamics_parameter_gradient_equals_twin(name):
+    """Forward dynamics (with external wrenches) and M^-1 of ``model.with_inertial_parameters(phi)``: the
+    analytic gradients w.r.t. (phi, q) (``d qdd = -M^-1 Y dphi``, ``d M^-1 = -M^-1 dM M^-1``) equal autograd
+    through the torch articulated-body algorithm and the torch inverse, to 1e-10 relative. (Their
+    finite differences are too noisy for gradcheck's absolute tolerance: M is ill-conditioned on these
+    models, ``|qdd|`` reaches 1e2.)"""
+    m, q, qd, qdd, phi = _phi_case(name)
+    f_ext = 0.5 * torch.randn(q.shape[:-1] + (m.nb, 6), dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    tau = tc.inverse_dynamics(m, q, qd, qdd)
+    fns = {"qdd": lambda mm, a: tc.forward_dynamics(mm, a, qd, tau, f_ext=f_ext),
+           "Minv": lambda mm, a: tc.mass_matrix_inverse(mm, a)}
+    for key, f in fns.items():
+        jac = {}
+        for mode in ("analytic", "autograd"):
+            with tc.gradient_mode(mode):
+                jac[mode] = torch.autograd.functional.jacobian(lambda x, y: f(m.with_inertial_parameters(x), y),
+                                                               (phi, q.clone()))
+        for ja, jt, what in zip(jac["analytic"], jac["autograd"], ("phi", "q")):
+            scale = jt.abs().max()
+            assert scale > 0
+            assert (ja - jt).abs().max() <= 1e-10 * scale, (key, what, float((ja - jt).abs().max() / scale))
+    # and the phi-gradient of qdd against central differences along a random direction (relative)
+    d = torch.randn(phi.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(9)) * 1e-3
+    p = phi.clone().requires_grad_()
+    g = torch.randn(q.shape[:-1] + (m.nv,), dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    (fns["qdd"](m.with_inertial_parameters(p), q) * g).sum().backward()
+    h = 1e-4
+    fd = ((fns["qdd"](m.with_inertial_parameters(phi + h * d), q)
+           - fns["qdd"](m.with_inertial_parameters(phi - h * d), q)) * g).sum() / (2 * h)
+    assert abs(float((p.grad * d).sum()) - float(fd)) <= 1e-6 * abs(float(fd))
 
 
 def test_parameter_gradient_equals_regressor():

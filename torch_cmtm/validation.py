@@ -52,6 +52,16 @@ def _as_tensor(name: str, x, like: Optional[torch.Tensor], default_dtype: torch.
         raise TypeError(f"{name}: expected a tensor, got {type(x).__name__}") from e
 
 
+def _check_like(fn: str, name: str, x: torch.Tensor, q: torch.Tensor) -> None:
+    """``x`` is float32/float64 with the dtype and device of ``q``."""
+    if x.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{fn}: {name} must be float32 or float64, got {x.dtype}")
+    if x.dtype != q.dtype:
+        raise TypeError(f"{fn}: mixed dtypes: q is {q.dtype} but {name} is {x.dtype}")
+    if x.device != q.device:
+        raise ValueError(f"{fn}: mixed devices: q is on {q.device} but {name} is on {x.device}")
+
+
 def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str] = ("q",),
                 check_finite: bool = True, names: Sequence[str] = ("q", "qd", "qdd")
                 ) -> Tuple[Model, torch.Tensor, Optional[torch.Tensor], Optional[torch.Tensor]]:
@@ -77,12 +87,7 @@ def check_state(model: Model, fn: str, q, qd=None, qdd=None, need: Sequence[str]
         if x is None:
             continue
         k = label[k0]
-        if x.dtype not in (torch.float32, torch.float64):
-            raise TypeError(f"{fn}: {k} must be float32 or float64, got {x.dtype}")
-        if x.dtype != q.dtype:
-            raise TypeError(f"{fn}: mixed dtypes: q is {q.dtype} but {k} is {x.dtype}")
-        if x.device != q.device:
-            raise ValueError(f"{fn}: mixed devices: q is on {q.device} but {k} is on {x.device}")
+        _check_like(fn, k, x, q)
         if x.dim() == 0 or x.shape[-1] != sizes[k0]:
             raise ValueError(f"{fn}: {k} has shape {tuple(x.shape)}, expected (..., {sizes[k0]}) for model "
                              f"{model.name!r} (n{'q' if k0 == 'q' else 'v'} = {sizes[k0]})")
@@ -129,12 +134,7 @@ def check_f_ext(model: Model, fn: str, f_ext, like: torch.Tensor) -> Optional[to
     if f_ext is None:
         return None
     f = _as_tensor("f_ext", f_ext, like, model.dtype)
-    if f.dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"{fn}: f_ext must be float32 or float64, got {f.dtype}")
-    if f.dtype != like.dtype:
-        raise TypeError(f"{fn}: mixed dtypes: q is {like.dtype} but f_ext is {f.dtype}")
-    if f.device != like.device:
-        raise ValueError(f"{fn}: mixed devices: q is on {like.device} but f_ext is on {f.device}")
+    _check_like(fn, "f_ext", f, like)
     want = like.shape[:-1] + (model.nb, 6)
     if f.dim() < 2 or f.shape[-2:] != (model.nb, 6):
         raise ValueError(f"{fn}: f_ext has shape {tuple(f.shape)}, expected (..., {model.nb}, 6) for model "
