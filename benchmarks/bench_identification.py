@@ -51,6 +51,11 @@ def bench_regressor(m, pm, repeats):
     def ours_fn():
         return tc.joint_torque_regressor(m, q, qd, qdd)
 
+    Ybuf = torch.empty(B, m.nv, m.nb, 10, dtype=torch.float64)
+
+    def ours_out_fn():  # into one reused buffer, as Pinocchio's loop rewrites data.jointTorqueRegressor
+        return tc.joint_torque_regressor(m, q, qd, qdd, out=Ybuf)
+
     def wrench_fn():
         return tc.external_wrench_regressor(m, q, qd, qdd)
 
@@ -70,9 +75,11 @@ def bench_regressor(m, pm, repeats):
         t_pin = best_of(pin_loop, repeat=3) / B * 1e6
         t_stack = best_of(pin_stacked, repeat=3) / B * 1e6
         t_wr = best_of(wrench_fn, repeat=3) / B * 1e6
-        rows.append((t_ours, t_pin, t_stack, t_wr))
+        t_out = best_of(ours_out_fn, repeat=3) / B * 1e6
+        rows.append((t_ours, t_pin, t_stack, t_wr, t_out))
     rows = np.array(rows)
     ratio = rows[:, 0] / rows[:, 1]
+    ratio_out = rows[:, 4] / rows[:, 1]
     print(f"\n(a) joint-torque regressor, batch {B} ({m.nv} x {10 * m.nb} per state)          us/state")
     print(f"  torch_cmtm.joint_torque_regressor (C++)                  {rows[:, 0].min():8.2f}   "
           f"(runs: {', '.join(f'{x:.1f}' for x in rows[:, 0])})")
@@ -81,6 +88,11 @@ def bench_regressor(m, pm, repeats):
     print(f"  same loop, each result copied into one stacked array     {rows[:, 2].min():8.2f}")
     print(f"  ratio torch_cmtm / Pinocchio loop: best {rows[:, 0].min() / rows[:, 1].min():.2f}x, per run "
           f"{ratio.min():.2f}-{ratio.max():.2f}x (target <= 1.0x)")
+    print(f"  torch_cmtm.joint_torque_regressor(out=Y), Y reused        {rows[:, 4].min():8.2f}   "
+          f"(runs: {', '.join(f'{x:.1f}' for x in rows[:, 4])})")
+    print(f"  ratio with out= / Pinocchio loop (both rewrite one buffer): best "
+          f"{rows[:, 4].min() / rows[:, 1].min():.2f}x, per run {ratio_out.min():.2f}-{ratio_out.max():.2f}x "
+          "(target <= 1.0x)")
     print(f"  torch_cmtm.external_wrench_regressor (6 x {10 * m.nb})               {rows[:, 3].min():8.2f}")
     print(f"  max relative difference to Pinocchio (4 states): {err:.1e}")
 

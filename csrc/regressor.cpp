@@ -12,7 +12,8 @@
 // cotangent of Y goes to cotangents of W and S, of the world poses and of (v, dv), then through the
 // shared backward sweep of derivatives.h, each sample's forward states recomputed in a scratch buffer.
 //
-// Registered as torch.ops.torch_cmtm.{joint_torque_regressor, external_wrench_regressor, regressor_vjp};
+// Registered as torch.ops.torch_cmtm.{joint_torque_regressor, external_wrench_regressor, regressor_out,
+// regressor_vjp};
 // the Python wrappers (torch_cmtm/_cpp_regressor.py) flatten the batch and pass the flattened model.
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -392,14 +393,26 @@ void regressor_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T*
   });
 }
 
+// The regressor of the states written into `out` (N, rows, nb * 10); `out` == nullptr: a fresh tensor.
 template <bool kWrench>
 at::Tensor run(const char* fn, const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q_,
-               const at::Tensor& qd_, const at::Tensor& qdd_, const at::Tensor& base_acc_, int64_t nb_arg) {
+               const at::Tensor& qd_, const at::Tensor& qdd_, const at::Tensor& base_acc_, int64_t nb_arg,
+               const at::Tensor* out_ = nullptr) {
   const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_);
   const int64_t N = in.N, nv = in.nv, nb = ints.data_ptr<int64_t>()[0];
   TORCH_CHECK(nb_arg == nb, fn, ": nb=", nb_arg, " but the packed model has ", nb, " bodies");
-  at::Tensor out = at::empty({N, kWrench ? int64_t(6) : nv, nb * kParams}, in.q.options());
-  advise_huge_pages(out.data_ptr(), out.nbytes());
+  const int64_t rows = kWrench ? int64_t(6) : nv;
+  at::Tensor out;
+  if (out_ != nullptr) {
+    out = *out_;
+    TORCH_CHECK_VALUE(out.device().is_cpu() && out.scalar_type() == reals.scalar_type() && out.is_contiguous(), fn,
+                      ": out must be a contiguous CPU tensor of the model's dtype");
+    TORCH_CHECK_VALUE(out.dim() == 3 && out.size(0) == N && out.size(1) == rows && out.size(2) == nb * kParams, fn,
+                      ": out has shape ", out.sizes(), ", expected (", N, ", ", rows, ", ", nb * kParams, ")");
+  } else {
+    out = at::empty({N, rows, nb * kParams}, in.q.options());
+    advise_huge_pages(out.data_ptr(), out.nbytes());
+  }
   AT_DISPATCH_FLOATING_TYPES(in.q.scalar_type(), "torch_cmtm_regressor", [&] {
     const auto m = view_model<scalar_t>(ints, reals);
     auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
@@ -420,6 +433,17 @@ at::Tensor external_wrench_regressor(const at::Tensor& ints, const at::Tensor& r
                                      const at::Tensor& qd, const at::Tensor& qdd, const at::Tensor& base_acc,
                                      int64_t nb) {
   return run<true>("torch_cmtm.external_wrench_regressor", ints, reals, q, qd, qdd, base_acc, nb);
+}
+
+// Into a caller's buffer (identification loops that evaluate batches of the same size repeatedly): the
+// output is 100 kB per Talos state, and a fresh tensor's first touch (page faults, the kernel's zeroing)
+// costs more than computing it.
+void regressor_out(const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q, const at::Tensor& qd,
+                   const at::Tensor& qdd, const at::Tensor& base_acc, int64_t nb, bool wrench, at::Tensor out) {
+  if (wrench)
+    run<true>("torch_cmtm.regressor_out", ints, reals, q, qd, qdd, base_acc, nb, &out);
+  else
+    run<false>("torch_cmtm.regressor_out", ints, reals, q, qd, qdd, base_acc, nb, &out);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> regressor_vjp(const at::Tensor& ints, const at::Tensor& reals,
@@ -458,6 +482,8 @@ TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
         "int nb) -> Tensor");
   m.def("external_wrench_regressor(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, "
         "Tensor base_acc, int nb) -> Tensor");
+  m.def("regressor_out(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc, int nb, "
+        "bool wrench, Tensor(a!) out) -> ()");
   m.def("regressor_vjp(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc, Tensor G, "
         "bool wrench) -> (Tensor, Tensor, Tensor)");
 }
@@ -465,5 +491,6 @@ TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
 TORCH_LIBRARY_IMPL(torch_cmtm, CPU, m) {
   m.impl("joint_torque_regressor", &tcm::joint_torque_regressor);
   m.impl("external_wrench_regressor", &tcm::external_wrench_regressor);
+  m.impl("regressor_out", &tcm::regressor_out);
   m.impl("regressor_vjp", &tcm::regressor_vjp);
 }

@@ -403,3 +403,43 @@ def test_portable_and_avx2_builds_agree():
     assert [o[0] for o in outs] == ["avx2", "portable"]
     for a, b in zip(outs[0][1:], outs[1][1:]):
         assert rel_err(a, b) < 1e-13
+
+
+@pytest.mark.parametrize("backend", ["auto", "torch"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_regressor_out(backend, dtype):
+    """``out=``: the kernels (and the torch path) write the regressor into a caller's buffer, bitwise the
+    fresh result, batch dimensions kept; the buffer is returned and reused across calls."""
+    from torch_cmtm.identification.regressor import regressor
+    m = MODELS["talos"].to(dtype)
+    q, qd, qdd = (x.to(dtype).reshape(2, 3, -1) for x in _states(m, 6, seed=31))
+    with tc.use_backend(backend):
+        for fn, rows in ((tc.joint_torque_regressor, m.nv), (tc.external_wrench_regressor, 6)):
+            buf = torch.full((2, 3, rows, m.nb, 10), float("nan"), dtype=dtype)
+            Y = fn(m, q, qd, qdd)
+            assert fn(m, q, qd, qdd, out=buf) is buf
+            assert torch.equal(buf, Y)
+            q2 = q.flip(0)
+            fn(m, q2, qd, qdd, out=buf)  # reused
+            assert torch.equal(buf, fn(m, q2, qd, qdd))
+        buf = torch.empty((2, 3, m.nv + 6, m.nb, 10), dtype=dtype)
+        assert torch.equal(regressor(m, q, qd, qdd, "both", out=buf), regressor(m, q, qd, qdd, "both"))
+
+
+def test_regressor_out_bad_input():
+    m = MODELS["panda"]
+    q, qd, qdd = _states(m, 4, seed=2)
+    good = torch.empty(4, m.nv, m.nb, 10, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"out has shape \(4, 7, 9, 10\)|out has shape"):
+        tc.joint_torque_regressor(m, q, qd, qdd, out=good[:, :, :-1])
+    with pytest.raises(TypeError, match="out is torch.float32"):
+        tc.joint_torque_regressor(m, q, qd, qdd, out=good.float())
+    with pytest.raises(ValueError, match="contiguous"):
+        tc.joint_torque_regressor(m, q, qd, qdd, out=good.transpose(0, 1).contiguous().transpose(0, 1))
+    with pytest.raises(TypeError, match="must be a torch.Tensor"):
+        tc.joint_torque_regressor(m, q, qd, qdd, out=good.numpy())
+    with pytest.raises(RuntimeError, match="not differentiable"):
+        tc.joint_torque_regressor(m, q.clone().requires_grad_(), qd, qdd, out=good)
+    with torch.no_grad():
+        tc.joint_torque_regressor(m, q.clone().requires_grad_(), qd, qdd, out=good)
+    assert torch.equal(good, tc.joint_torque_regressor(m, q, qd, qdd))

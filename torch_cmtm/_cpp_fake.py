@@ -105,9 +105,14 @@ def register() -> None:
     def _external_wrench_regressor(ints, reals, q, qd, qdd, base_acc, nb):
         return new(qd, qd.shape[0], 6, 10 * nb)
 
+    @reg("regressor_out")
+    def _regressor_out(ints, reals, q, qd, qdd, base_acc, nb, wrench, out):
+        return None
+
     @reg("regressor_vjp")
     def _regressor_vjp(ints, reals, q, qd, qdd, base_acc, G, wrench):
         return three(qd)
+
     # forward dynamics (csrc/aba.cpp, aba_derivatives.cpp, mass_matrix_solve.cpp): nb is an argument
     @reg("aba")
     def _aba(ints, reals, q, qd, tau, base_acc, pivot_min, nb, f_ext=None, save_factors=False):

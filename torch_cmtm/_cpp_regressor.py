@@ -5,7 +5,8 @@
 - :func:`regressor_vjp` ``(model, q, qd, qdd, base_acc, G, kind) -> (g_dq, g_qd, g_qdd)``, each (..., nv): the
   backward of :func:`regressor` (``regressor.regressor_vjp`` and the kinematics VJP), dq the local tangent
 
-Registered as ``torch.ops.torch_cmtm.{joint_torque_regressor, external_wrench_regressor, regressor_vjp}`` when
+Registered as ``torch.ops.torch_cmtm.{joint_torque_regressor, external_wrench_regressor, regressor_out,
+regressor_vjp}`` when
 ``torch_cmtm._C`` loads. Batch dimensions are flattened here and restored; CPU tensors only; not
 differentiable (the autograd Function :class:`torch_cmtm.autograd.RegressorFn` supplies the backward).
 """
@@ -32,17 +33,21 @@ def available() -> bool:
 
 
 def regressor(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
-              kind: str) -> torch.Tensor:
+              kind: str, out: torch.Tensor = None) -> torch.Tensor:
     """The joint-torque (``kind="torque"``, (..., nv, nb, 10)) or external-wrench (``"wrench"``,
-    (..., 6, nb, 10)) regressor of the states, with the base acceleration ``base_acc`` (``[-g; 0]``)."""
+    (..., 6, nb, 10)) regressor of the states, with the base acceleration ``base_acc`` (``[-g; 0]``);
+    written into ``out`` (contiguous, that shape) when given, which is returned."""
     if kind not in _OPS:
         raise ValueError(f"torch_cmtm regressor: kind must be 'torque' or 'wrench', got {kind!r}")
     if not available():
         raise RuntimeError("torch_cmtm: the C++ regressor kernels are not available "
                            f"(extension load error: {_cpp.load_error()}); use torch_cmtm.algorithms.regressor")
     batch, _, args = _cppd._state_args(f"torch_cmtm {_OPS[kind]}", model, q, qd, qdd, base_acc)
-    Y = getattr(torch.ops.torch_cmtm, _OPS[kind])(*args, model.nb)
     rows = model.nv if kind == "torque" else 6
+    if out is not None:
+        torch.ops.torch_cmtm.regressor_out(*args, model.nb, kind == "wrench", out.view(-1, rows, model.nb * 10))
+        return out
+    Y = getattr(torch.ops.torch_cmtm, _OPS[kind])(*args, model.nb)
     return Y.reshape(batch + (rows, model.nb, 10))
 
 

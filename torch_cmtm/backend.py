@@ -384,13 +384,14 @@ def mass_matrix(m, q):
 # ---- regressors (algorithms/regressor.py, csrc/regressor.cpp) ---------------------------------------
 
 @_inertia_free
-def regressor_values(m, q, qd, qdd, base_acc, kind):
+def regressor_values(m, q, qd, qdd, base_acc, kind, out=None):
     """The regressor of ``kind`` ("torque" or "wrench") without an autograd graph: the C++ kernel for CPU
-    tensors, else the torch reference."""
+    tensors, else the torch reference; written into ``out`` (contiguous, the result's shape) when given."""
     if uses_cpp(q) and _cppr.available():
-        return _cppr.regressor(m, q.detach(), qd.detach(), qdd.detach(), base_acc.detach(), kind)
+        return _cppr.regressor(m, q.detach(), qd.detach(), qdd.detach(), base_acc.detach(), kind, out)
     with torch.no_grad():
-        return reg.regressor_from_states(m, body_states(m, q, qd, qdd, base_acc), kind)
+        Y = reg.regressor_from_states(m, body_states(m, q, qd, qdd, base_acc), kind)
+        return Y if out is None else out.copy_(Y)
 
 
 def regressor_vjp_ok(*ts) -> bool:
@@ -407,6 +408,8 @@ def regressor(m, q, qd, qdd, base_acc, kind):
         from .autograd import RegressorFn
         return RegressorFn.apply(q, qd, qdd, m, base_acc, kind)
     return regressor_values(m, q, qd, qdd, base_acc, kind)
+
+
 @_inertia_free
 def mass_matrix_values(m, q):
     """M(q) without an autograd graph: the C++ CRBA, or the torch reference."""
