@@ -136,7 +136,7 @@ def batched_lbfgs(merit_fn: Callable[[], torch.Tensor], params, batch_shape: Seq
                   c2: float = 0.9, max_ls: int = 25) -> Tuple[torch.Tensor, int]:
     """One L-BFGS per independent problem, evaluated in lock-step as one batch.
 
-    ``merit_fn()`` returns the per-problem objective ``(*batch,)`` of the current ``params`` (leaf tensors
+    ``merit_fn()`` returns the per-problem objective of shape ``(*batch,)`` for the current ``params`` (leaf tensors
     whose leading dims are ``batch_shape``; problem b's value must depend on problem b's slice only).
     Unlike ``torch.optim.LBFGS`` on the sum, every problem keeps its own curvature pairs, search direction
     and step length (a weak-Wolfe line search: Armijo ``f <= f0 + c1 t g.d`` and curvature
@@ -145,7 +145,7 @@ def batched_lbfgs(merit_fn: Callable[[], torch.Tensor], params, batch_shape: Seq
     call of ``merit_fn`` evaluates every problem at its own trial point. A problem stops after
     ``max_iter`` accepted steps, when ``max |g| <= tolerance_grad``, when a step changes ``x`` by less
     than ``tolerance_change`` (max norm), or after ``max_ls`` rejected trials in one line search (keeping
-    the last trial if it satisfies Armijo); ``done`` (*batch,) marks problems not to move.
+    the last trial if it satisfies Armijo); ``done`` (shape ``(*batch,)``) marks problems not to move.
 
     Returns the per-problem final objective (detached) and the number of ``merit_fn`` evaluations.
     """

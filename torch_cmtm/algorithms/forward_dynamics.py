@@ -32,7 +32,8 @@ from .kinematics import _K_times, body_states
 
 __all__ = ["aba", "pivot_thresholds", "ldl", "ldl_solve", "dof_parents", "ltdl_factor", "ltdl_solve", "PIVOT_RTOL"]
 
-# a pivot must exceed PIVOT_RTOL * eps(dtype) times the scale of its subtree's inertia
+#: A pivot of the articulated-body (or LTDL) factorisation must exceed ``PIVOT_RTOL * eps(dtype)`` times
+#: the scale of its subtree's inertia; below it the mass matrix is reported singular.
 PIVOT_RTOL = 100.0
 
 
