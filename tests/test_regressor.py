@@ -299,8 +299,9 @@ def test_gradcheck_wrt_parameters(name):
 @pytest.mark.parametrize("name", ["tree2", "panda", "talos"])
 def test_forward_dynamics_parameter_gradient_equals_twin(name):
     """Forward dynamics (with external wrenches) and M^-1 of ``model.with_inertial_parameters(phi)``: the
-    analytic gradients w.r.t. (phi, q) (``d qdd = -M^-1 Y dphi``, ``d M^-1 = -M^-1 dM M^-1``) equal autograd
-    through the torch articulated-body algorithm and the torch inverse, to 1e-10 relative. (Their
+    analytic gradients w.r.t. (phi, q) (``d qdd = -M^-1 Y dphi``, ``d M^-1 = -M^-1 dM M^-1``), along random
+    cotangents, equal autograd through the torch articulated-body algorithm and the torch inverse, to 1e-10
+    relative. (Their
     finite differences are too noisy for gradcheck's absolute tolerance: M is ill-conditioned on these
     models, ``|qdd|`` reaches 1e2.)"""
     m, q, qd, qdd, phi = _phi_case(name)
@@ -308,16 +309,22 @@ def test_forward_dynamics_parameter_gradient_equals_twin(name):
     tau = tc.inverse_dynamics(m, q, qd, qdd)
     fns = {"qdd": lambda mm, a: tc.forward_dynamics(mm, a, qd, tau, f_ext=f_ext),
            "Minv": lambda mm, a: tc.mass_matrix_inverse(mm, a)}
+    gen = torch.Generator().manual_seed(11)
     for key, f in fns.items():
-        jac = {}
-        for mode in ("analytic", "autograd"):
-            with tc.gradient_mode(mode):
-                jac[mode] = torch.autograd.functional.jacobian(lambda x, y: f(m.with_inertial_parameters(x), y),
-                                                               (phi, q.clone()))
-        for ja, jt, what in zip(jac["analytic"], jac["autograd"], ("phi", "q")):
-            scale = jt.abs().max()
-            assert scale > 0
-            assert (ja - jt).abs().max() <= 1e-10 * scale, (key, what, float((ja - jt).abs().max() / scale))
+        for trial in range(3):  # vector-Jacobian products along random cotangents
+            G = None
+            grads = {}
+            for mode in ("analytic", "autograd"):
+                p, a = phi.clone().requires_grad_(), q.clone().requires_grad_()
+                with tc.gradient_mode(mode):
+                    y = f(m.with_inertial_parameters(p), a)
+                    if G is None:
+                        G = torch.randn(y.shape, dtype=y.dtype, generator=gen)
+                    grads[mode] = torch.autograd.grad((y * G).sum(), (p, a))
+            for ga, gt, what in zip(grads["analytic"], grads["autograd"], ("phi", "q")):
+                scale = gt.abs().max()
+                assert scale > 0
+                assert (ga - gt).abs().max() <= 1e-10 * scale, (key, what, float((ga - gt).abs().max() / scale))
     # and the phi-gradient of qdd against central differences along a random direction (relative)
     d = torch.randn(phi.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(9)) * 1e-3
     p = phi.clone().requires_grad_()
