@@ -16,7 +16,7 @@ import torch_cmtm as tc
 from torch_cmtm.costs import Context, ObstacleDistance, SelfCollision
 from oracles import erd_path, to_pin
 
-pin = pytest.importorskip("pinocchio")
+import pinocchio as pin
 D = torch.float64
 ERD = os.path.dirname(erd_path("talos_data"))           # .../example-robot-data/robots
 SHARE = os.path.dirname(os.path.dirname(ERD))          # the folder that contains the package

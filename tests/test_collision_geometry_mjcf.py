@@ -10,7 +10,7 @@ import torch
 import torch_cmtm as tc
 from torch_cmtm.costs import Context, ObstacleDistance, SelfCollision
 
-mujoco = pytest.importorskip("mujoco")
+import mujoco
 D = torch.float64
 
 

@@ -2,23 +2,18 @@
 problem solved through the analytic forward-dynamics backward reaches its target and holds every limit."""
 from __future__ import annotations
 
-import importlib.util
-import os
 
 import pytest
 import torch
 
-pytest.importorskip("pinocchio")  # example-robot-data comes with the test requirements
+from example_modules import load_example
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import pinocchio  # noqa: F401
+
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location("differentiable_rollout",
-                                                  os.path.join(ROOT, "examples", "differentiable_rollout.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_example("differentiable_rollout")
 
 
 def test_quick_run_reaches_the_target_within_the_limits(tmp_path):

@@ -20,7 +20,7 @@ import torch_cmtm as tc
 import oracles as O
 from torch_cmtm import _cpp_derivatives as cd
 
-pin = pytest.importorskip("pinocchio")
+import pinocchio as pin
 
 ROBOTS = ["panda", "talos", "g1"]
 SEEDS = {"panda": 11, "talos": 12, "g1": 13}
@@ -183,7 +183,7 @@ def test_random_trees_vs_pinocchio(seed, n, floating, backend, tmp_path):
     Joints at the body origins (no anchors), so that our body frames are Pinocchio's joint frames (with an
     anchor, our body frame is the joint frame at the anchor: the MuJoCo test covers that through
     contact_wrench)."""
-    mujoco = pytest.importorskip("mujoco")
+    import mujoco
     from mjcf_gen import random_mjcf_tree
 
     xml = random_mjcf_tree(seed, n, floating=floating, multi_joint=False, joint_pos=False)
@@ -320,7 +320,7 @@ def test_gradcheck_mass_matrix_inverse():
     C++ forward: the torch reference's world-frame CRBA leaves ~1e-12 of rounding in M^-1 at a base 1 m from
     the origin, 1e-6 in central differences, too much for gradcheck's entrywise tolerance; the torch
     backward is checked against central differences of the C++ forward below."""
-    pytest.importorskip("mujoco")
+    import mujoco  # noqa: F401
     from mjcf_gen import random_mjcf_tree
     m = tc.load_mjcf(random_mjcf_tree(402, 7, floating=True, multi_joint=False))
     q = states(m, 2, 65)[0]

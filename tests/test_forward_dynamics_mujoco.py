@@ -18,8 +18,8 @@ import torch_cmtm as tc
 from torch_cmtm.loaders.mjcf import MujocoStateMap
 from mjcf_gen import random_mjcf_tree
 
-mujoco = pytest.importorskip("mujoco")
-gymnasium = pytest.importorskip("gymnasium")
+import mujoco
+import gymnasium
 
 ASSETS = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets")
 GYM = sorted(glob.glob(os.path.join(ASSETS, "*.xml")))

@@ -9,7 +9,6 @@ sole held fixed (the base motion solved from the sole's zero velocity and accele
 from Pinocchio's reading of the URDF, the capsule clearances by Pinocchio's frame placements and a numpy
 segment distance; then MuJoCo's verdict (recomputed from the simulation logs) and that the optimised
 trajectory identifies the base parameters better than the initial one."""
-import importlib.util
 import os
 
 import numpy as np
@@ -17,21 +16,14 @@ import pytest
 import torch
 
 import torch_cmtm as tc
+from example_modules import load_example
 
-pin = pytest.importorskip("pinocchio")
-mujoco = pytest.importorskip("mujoco")
+import pinocchio as pin
+import mujoco
 torch.set_num_threads(1)
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _load_example():
-    spec = importlib.util.spec_from_file_location("humanoid_pe", os.path.join(ROOT, "examples", "humanoid_pe.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-hp = _load_example()
+hp = load_example("humanoid_pe")
 
 
 @pytest.fixture(scope="module")

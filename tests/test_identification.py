@@ -21,7 +21,7 @@ from mjcf_gen import random_mjcf_tree
 from torch_cmtm.identification import (IdentificationError, LogCholeskyParameters, log_cholesky_from_parameters,
                                        parameters_from_log_cholesky, random_states)
 
-pin = pytest.importorskip("pinocchio")
+import pinocchio as pin
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARM = os.path.join(ROOT, "models", "spherical_arm.xml")

@@ -3,20 +3,16 @@ trajectory has a lower condition number, identifies the base parameters better a
 a validation trajectory better than the non-optimised one of the same length, within the Panda's real
 limits; the fitted models are physically consistent. The example asserts all of this itself; the test
 repeats the comparisons on its returned numbers."""
-import importlib.util
-import os
 
 import pytest
 
-pytest.importorskip("mujoco")
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from example_modules import load_example
+
+import mujoco  # noqa: F401
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location("identify_arm", os.path.join(ROOT, "examples", "identify_arm.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_example("identify_arm")
 
 
 def test_identify_arm_quick(tmp_path):

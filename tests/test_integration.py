@@ -17,7 +17,7 @@ import torch_cmtm as tc
 import oracles as O
 from torch_cmtm import integration as I
 
-pin = pytest.importorskip("pinocchio")
+import pinocchio as pin
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARM = os.path.join(ROOT, "models", "spherical_arm.xml")
 

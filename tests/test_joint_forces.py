@@ -97,7 +97,7 @@ def test_values_match_recursion(name):
 @pytest.mark.parametrize("name", ["panda", "talos", "g1"])
 def test_against_pinocchio_data_f(name):
     """Our ``fj`` of the body of joint j is Pinocchio's ``data.f[j]`` after ``rnea`` (joint frame)."""
-    pin = pytest.importorskip("pinocchio")
+    import pinocchio as pin
     m, pm = O.load_pair(name)
     pd = pm.createData()
     q, qd, qdd = O.random_state(m, 4, seed=SEEDS[name] + 1)

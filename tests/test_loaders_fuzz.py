@@ -96,10 +96,10 @@ def test_fuzz_urdf(name):
 
 @pytest.mark.parametrize("path", [os.path.join(ROOT, "models", "spherical_arm.xml"), "ant"])
 def test_fuzz_mjcf(path, tmp_path, monkeypatch):
-    pytest.importorskip("mujoco")
+    import mujoco  # noqa: F401
     monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
     if path == "ant":
-        gym = pytest.importorskip("gymnasium")
+        import gymnasium as gym
         path = os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "ant.xml")
     with open(path, "rb") as fh:
         data = fh.read()

@@ -12,7 +12,7 @@ import torch
 import oracles as O
 import torch_cmtm as tc
 
-pin = pytest.importorskip("pinocchio")
+import pinocchio as pin
 
 BOX = """<robot name="box"><link name="box">
   <inertial><origin xyz="0.05 -0.02 0.1" rpy="0.2 0.1 -0.3"/><mass value="2.5"/>
@@ -167,7 +167,7 @@ def test_one_body_floating_base_is_a_free_body(tmp_path):
 def test_mjcf_without_joints_against_mujoco():
     """An MJCF with static bodies only (nv = 0): body and site poses equal MuJoCo's xpos/xmat; an empty
     world (no bodies) loads too, with no mass (CoM refuses with a clear error)."""
-    mujoco = pytest.importorskip("mujoco")
+    import mujoco
     xml = """<mujoco><worldbody><body name="b" pos="0.1 0.2 1" euler="0.1 0.2 0.3">
       <inertial pos="0 0 0.1" mass="1.5" diaginertia="0.1 0.2 0.3"/><site name="tip" pos="0 0 0.5"/>
       <body name="c" pos="0 1 0" quat="0.9 0.1 0.3 0.2"><geom type="sphere" size="0.1"/></body></body>

@@ -13,7 +13,7 @@ import torch_cmtm as tc
 from torch_cmtm import _cpp, _cpp_derivatives as cd
 from torch_cmtm.model import planar_basis
 
-pin = pytest.importorskip("pinocchio")
+import pinocchio as pin
 
 RTOL = 1e-10
 T = lambda *xs: tuple(torch.as_tensor(x, dtype=torch.float64) for x in xs)

@@ -147,7 +147,7 @@ def _mjcf_twin(mj):
 def test_sdf_twin_of_mjcf_ball_joints_and_joint_frames():
     """The seed paper's spherical arm (ball joints) as SDF, joint frames at MuJoCo's anchors: the same
     physics as load_mjcf (links and sites compared by name), fixed to the world by its first joint."""
-    mujoco = pytest.importorskip("mujoco")
+    import mujoco
     path = os.path.join(ROOT, "models", "spherical_arm.xml")
     mj = mujoco.MjModel.from_xml_path(path)
     ref = tc.load_mjcf(mj)

@@ -13,7 +13,7 @@ import torch
 import oracles as O
 import torch_cmtm as tc
 
-pin = pytest.importorskip("pinocchio")
+import pinocchio as pin
 
 PARAMS = ("R0", "p0", "axis", "M", "link_R", "link_p", "lower", "upper", "velocity_limit", "effort_limit")
 

@@ -21,8 +21,8 @@ import torch
 import oracles as O
 import torch_cmtm as tc
 
-pin = pytest.importorskip("pinocchio")
-mujoco = pytest.importorskip("mujoco")
+import pinocchio as pin
+import mujoco
 
 RTOL = 1e-10
 N_STATES = 2
@@ -34,7 +34,7 @@ def _erd_urdfs():
 
 
 def _gym_mjcfs():
-    gym = pytest.importorskip("gymnasium")
+    import gymnasium as gym
     return sorted(glob.glob(os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "*.xml")))
 
 

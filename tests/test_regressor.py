@@ -118,7 +118,7 @@ def test_floating_base_rows_are_base_wrench():
 
 @pytest.mark.parametrize("name", ["panda", "talos", "g1"])
 def test_against_pinocchio(name):
-    pin = pytest.importorskip("pinocchio")
+    import pinocchio as pin
     m, pm = O.load_pair(name)
     pd = pm.createData()
     P = O.v_perm(m, pm)
