@@ -526,15 +526,16 @@ def rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext=None):
 
 def forward_dynamics(m, q, qd, tau, base_acc, f_ext=None):
     """``qdd``, differentiable in the active gradient mode (analytic: ForwardDynamicsFn). W.r.t. inertial
-    parameters phi: ``ID(q, qd, FD; phi) = tau`` gives ``d qdd = -M^-1 Y(q, qd, qdd) dphi``."""
+    parameters phi: ``ID(q, qd, FD; phi) = tau`` gives ``d qdd = -M^-1 Y(q, qd, qdd) dphi``, and FD is
+    affine in tau, so that is FD at ``tau - Y dphi`` (zero-valued ``dphi``) through ForwardDynamicsFn's
+    O(n) tau-gradient."""
     ins = (q, qd, tau) if f_ext is None else (q, qd, tau, f_ext)
     if inertia_requires_grad(m) and not _twin(*ins):
         md, dphi = _split_inertia(m)
-        qdd = forward_dynamics(md, q, qd, tau, base_acc, f_ext)
         with torch.no_grad():
-            Y = _torque_term(md, q.detach(), qd.detach(), qdd.detach(), base_acc.detach())  # (..., nv, nb, 10)
-            Minv = mass_matrix_inverse(md, q.detach())
-        return qdd - torch.einsum("...ij,...jbk,bk->...i", Minv, Y, dphi)
+            qdd = aba(md, q, qd, tau, base_acc, f_ext)
+            Y = _torque_term(md, q.detach(), qd.detach(), qdd, base_acc.detach())  # (..., nv, nb, 10)
+        return forward_dynamics(md, q, qd, tau - torch.einsum("...jbk,bk->...j", Y, dphi), base_acc, f_ext)
     if not _needs_grad(*ins):
         return aba(m, q, qd, tau, base_acc, f_ext)
     if _twin(*ins):
