@@ -5,7 +5,7 @@ every method). Each row prints torch_cmtm's time, the reference's and the ratio 
     ``inverse_dynamics`` vs Pinocchio's C++ batch ``rneaInParallel(1, ModelPool, ...)``;
     ``inverse_dynamics`` + backward of ``(tau**2).sum()`` vs a ``computeRNEADerivatives`` loop;
     ``inverse_dynamics_jacobians`` vs a ``computeRNEADerivatives`` loop;
-    float32 vs float64 for the same calls;
+    float32 vs float64 for the same calls (measured alternately);
 (b) Panda, batch 1: one ``inverse_dynamics`` call (microseconds per call) vs ``pin.rnea``;
 (c) KUKA iiwa 14 (``models/kuka_iiwa.urdf``, 7 revolute joints), batch 1000: ``forward_kinematics`` with
     grad + backward of a loss on every link position, vs pytorch_kinematics' ``forward_kinematics`` +
@@ -78,14 +78,15 @@ def talos(repeat: int):
 
     t_pin_par = common.best_of(lambda: pin.rneaInParallel(1, pool, Q, V, A), repeat, 4) / B
     t_pin_der = common.best_of(pin_der, repeat, 1) / B
-    rows = []
-    for dt in (torch.float64, torch.float32):
-        s = tuple(x.to(dt) for x in (q, qd, qdd))
-        t_id = common.best_of(lambda: tc.inverse_dynamics(m, *s), repeat, 8) / B
-        t_vjp = common.best_of(lambda: _grad_cost(m, *s), repeat, 2) / B
-        t_jac = common.best_of(lambda: tc.inverse_dynamics_jacobians(m, *s), repeat, 1) / B
-        rows.append((dt, t_id, t_vjp, t_jac))
-    (_, i64, v64, j64), (_, i32, v32, j32) = rows
+    # each call in float64 and float32 measured alternately (the pairs see the same machine load)
+    s64, s32 = (tuple(x.to(dt) for x in (q, qd, qdd)) for dt in (torch.float64, torch.float32))
+    i64, i32 = (t / B for t in common.best_alternately([lambda: tc.inverse_dynamics(m, *s64),
+                                                        lambda: tc.inverse_dynamics(m, *s32)], 6 * repeat, 8))
+    v64, v32 = (t / B for t in common.best_alternately([lambda: _grad_cost(m, *s64), lambda: _grad_cost(m, *s32)],
+                                                       6 * repeat, 4))
+    j64, j32 = (t / B for t in common.best_alternately([lambda: tc.inverse_dynamics_jacobians(m, *s64),
+                                                        lambda: tc.inverse_dynamics_jacobians(m, *s32)],
+                                                       8 * repeat, 1))
     FLOPS = flops(m)
     print(f"(a) Talos nv={m.nv}, batch {B}, 1 thread; |tau - rneaInParallel| / |tau| = {err:.1e}; flops per "
           f"state: rnea {FLOPS['rnea']:.0f}, forward + VJP {FLOPS['vjp']:.0f}, Jacobians {FLOPS['jacobians']:.0f}; "

@@ -10,7 +10,7 @@ import importlib.util
 import os
 import sys
 import time
-from typing import Callable, Tuple
+from typing import Callable, List, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -47,6 +47,22 @@ def best_of(fn: Callable[[], object], repeat: int = 5, number: int = 1) -> float
         for _ in range(number):
             fn()
         best = min(best, (time.perf_counter() - t) / number)
+    return best
+
+
+def best_alternately(fns: Sequence[Callable[[], object]], repeat: int = 5, number: int = 1) -> List[float]:
+    """:func:`best_of` for several callables measured in turn (f, g, f, g, ...), so that a change of the
+    machine's load hits each alike: the best (minimum) over ``repeat`` rounds of the mean time of
+    ``number`` calls of each, in seconds. One untimed warm-up call of each first."""
+    for fn in fns:
+        fn()
+    best = [float("inf")] * len(fns)
+    for _ in range(repeat):
+        for k, fn in enumerate(fns):
+            t = time.perf_counter()
+            for _ in range(number):
+                fn()
+            best[k] = min(best[k], (time.perf_counter() - t) / number)
     return best
 
 

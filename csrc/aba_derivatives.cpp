@@ -64,8 +64,8 @@ void aba_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T*
     ltdl::ltdl_solve(nv, nv, nv, lam.data(), dof_vend.data(), H, dinv, T(-1), dtau + nn);
     ltdl::ltdl_inverse<T>(nv, nv, lam.data(), dof_vend.data(), H, dinv, E);
     if constexpr (lanes::is_pack<V>()) {
-      lanes::store(dtau, 2 * nn, J, 3 * nn, n0);
-      lanes::store(E, nn, J + 2 * nn, 3 * nn, n0);
+      lanes::store_lines(dtau, 2 * nn, J, 3 * nn, n0);
+      lanes::store_lines(E, nn, J + 2 * nn, 3 * nn, n0);
     } else {
       for (int64_t i = 0; i < nn; ++i) H[i] = E[i];
     }

@@ -90,7 +90,7 @@ void crba_kernel(const FlatModel<T>& m, int64_t N, const T* q, T* H, lanes::Flag
         }
       }
     }
-    lanes::store(Hn, nv * nv, H, nv * nv, n0);
+    lanes::store_lines(Hn, nv * nv, H, nv * nv, n0);
   });
 }
 

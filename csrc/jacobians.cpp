@@ -75,7 +75,7 @@ void rnea_jacobians_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T
     der::rnea_jacobians_block(m, vend.data(), qv, qdv, qddv, bav, fext ? static_cast<const V*>(fv) : nullptr, buf,
                               o, w);
     if constexpr (lanes::is_pack<V>()) {
-      lanes::store(o, no, out, no, n0);
+      lanes::store_lines(o, no, out, no, n0);
       lanes::store(w, nw, wr, nw, n0);
     }
   };

@@ -224,6 +224,59 @@ inline void store(const V* v, int64_t n, scalar_t<V>* x, int64_t stride, int64_t
   }
 }
 
+// store() for large outputs (the full Jacobians write 35 KB per Talos state): the same values, bitwise,
+// written as whole aligned packs. A row of the batch starts anywhere within a pack, so store()'s packs
+// straddle two cache lines in most rows (3 in 4 rows of float32 with AVX-512) and each costs two line
+// accesses; here each aligned pack of row l is assembled by one shuffle from the row's values in two
+// consecutive transposed W x W blocks, and only the partial packs at either end of a row are written value
+// by value. (Non-temporal stores of the same packs measured no faster.)
+template <typename V>
+inline void store_lines(const V* v, int64_t n, scalar_t<V>* x, int64_t stride, int64_t n0) {
+  using T = scalar_t<V>;
+  constexpr int W = lanes_of<V>();
+  if constexpr (!is_pack<V>() || !detail::kShuffle) {
+    store(v, n, x, stride, n0);
+  } else {
+    if (n < 2 * W || reinterpret_cast<uintptr_t>(x) % sizeof(T) != 0) {
+      store(v, n, x, stride, n0);
+      return;
+    }
+    using I = IntPack<T>;
+    T* row[W];
+    int off[W];  // index of row l's first pack-aligned value
+    I idx[W];    // its aligned pack in (previous block, this block): values off .. off + W - 1
+    for (int l = 0; l < W; ++l) {
+      row[l] = x + (n0 + l) * stride;
+      off[l] = int((W - (reinterpret_cast<uintptr_t>(row[l]) / sizeof(T)) % W) % W);
+      for (int c = 0; c < W; ++c) idx[l][c] = off[l] + c;
+    }
+    V prev[W], blk[W];
+    int64_t i0 = 0;
+    for (; i0 + W <= n; i0 += W) {
+      for (int j = 0; j < W; ++j) blk[j] = v[i0 + j];
+      detail::transpose(blk);
+      for (int l = 0; l < W; ++l) {
+        if (off[l] == 0) {
+          __builtin_memcpy(row[l] + i0, &blk[l], sizeof(V));
+          continue;
+        }
+        if (i0 == 0) {  // the head, before the first aligned pack
+          for (int c = 0; c < off[l]; ++c) row[l][c] = blk[l][c];
+        } else {
+          const V p = __builtin_shuffle(prev[l], blk[l], idx[l]);
+          __builtin_memcpy(row[l] + i0 - W + off[l], &p, sizeof(V));
+        }
+        prev[l] = blk[l];
+      }
+    }
+    for (int l = 0; l < W; ++l) {  // what the last aligned pack left of the last block, then the rest
+      if (off[l])
+        for (int c = off[l]; c < W; ++c) row[l][i0 - W + c] = prev[l][c];
+      for (int64_t i = i0; i < n; ++i) row[l][i] = v[i][l];
+    }
+  }
+}
+
 // A per-thread scratch buffer of n values of type V (reused across calls; kernels carve it up).
 template <typename V> inline V* scratch(size_t n) {
   thread_local std::vector<V> buf;

@@ -16,34 +16,44 @@
 
 namespace tcm {
 
-// Rodrigues coefficients a = sin t / t, b = (1 - cos t) / t^2 of t2 = t^2 (so3._angle_coeffs: Taylor
-// series below small_angle_t2, lane-wise for packs).
+// Rodrigues coefficients a = sin t / t, b = (1 - cos t) / t^2 of t2 = t^2 and, when c is given, the right
+// Jacobian's c = (t - sin t) / t^3 (so3._angle_coeffs: Taylor series below small_angle_t2, lane-wise for
+// packs).
 template <typename V>
-inline void rodrigues_ab(V t2, V& a, V& b) {
+inline void rodrigues_coeffs(V t2, V& a, V& b, V* c) {
   using S = lanes::scalar_t<V>;
   const S small = sm::small_angle_t2<S>();
+  auto series_c = [&] { return S(1) / S(6) - t2 / S(120) + t2 * t2 / S(5040); };
   if constexpr (!lanes::is_pack<V>()) {
     if (t2 < small) {
       a = S(1) - t2 / S(6) + t2 * t2 / S(120);
       b = S(0.5) - t2 / S(24) + t2 * t2 / S(720);
+      if (c) *c = series_c();
     } else {
       const S t = std::sqrt(t2);
-      S s, c;
-      sm::sin_cos(t, &s, &c);
+      S s, co;
+      sm::sin_cos(t, &s, &co);
       a = s / t;
-      b = (S(1) - c) / (t * t);
+      b = (S(1) - co) / (t * t);
+      if (c) *c = (t - s) / (t2 * t);
     }
   } else {
     const auto tiny = t2 < small;
     const V tt = tiny ? V{} + S(1) : t2;  // keeps the unused branch finite
     const V t = lanes::vsqrt(tt);
-    V s, c;
-    lanes::sin_cos(t, &s, &c);
-    const V a_big = s / t, b_big = (S(1) - c) / (t * t);
+    V s, co;
+    lanes::sin_cos(t, &s, &co);
+    const V a_big = s / t, b_big = (S(1) - co) / (t * t);
     const V a_small = S(1) - t2 / S(6) + t2 * t2 / S(120), b_small = S(0.5) - t2 / S(24) + t2 * t2 / S(720);
     a = tiny ? a_small : a_big;
     b = tiny ? b_small : b_big;
+    if (c) *c = tiny ? V{} + series_c() : (t - s) / (tt * t);
   }
+}
+
+template <typename V>
+inline void rodrigues_ab(V t2, V& a, V& b) {
+  rodrigues_coeffs(t2, a, b, static_cast<V*>(nullptr));
 }
 
 // Rodrigues R = E + a [r x] + b [r x]^2 (so3.exp, same branches); [r x]^2 = r r^T - t2 E.
@@ -196,6 +206,42 @@ inline void K_times(const FlatModel<S>& m, int64_t b, const X* x, O* o) {
     }
     default:
       sm::zero6(o);
+  }
+}
+
+// The cotangent g (nv) of the local tangent dq -> the cotangent of the coordinates q, in place
+// (autograd.tangent_to_coordinate_grad; nq = nv, rotation vectors). Spherical r: g_r = Jr(r)^T g =
+// g + b r x g + c r x (r x g); free [p, r]: g_p = exp(r) g_lin = g + a r x g + b r x (r x g), g_r as
+// spherical; planar [x, y, theta]: g_xy = R2(theta) g_lin.
+template <typename S, typename V>
+inline void coordinate_map(const FlatModel<S>& m, const V* q, V* g) {
+  auto rot = [](const V* r, V k1, V k2, V* x) {  // x + k1 r x x + k2 r x (r x x), in place
+    V u[3], w[3];
+    sm::cross(r, x, u);
+    sm::cross(r, u, w);
+    for (int i = 0; i < 3; ++i) x[i] = x[i] + k1 * u[i] + k2 * w[i];
+  };
+  for (int64_t b = 0; b < m.nb; ++b) {
+    const int64_t s = m.q_start[b];
+    const int jt = int(m.jtype[b]);
+    if (jt == SPHERICAL || jt == FREE) {
+      const V* r = q + s + (jt == FREE ? 3 : 0);
+      const V t2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+      V a, bb, c;
+      rodrigues_coeffs(t2, a, bb, &c);
+      if (jt == FREE) {
+        rot(r, a, bb, g + s);
+        rot(r, bb, c, g + s + 3);
+      } else {
+        rot(r, bb, c, g + s);
+      }
+    } else if (jt == PLANAR) {
+      V sn, co;
+      lanes::sin_cos(q[s + 2], &sn, &co);
+      const V g0 = g[s], g1 = g[s + 1];
+      g[s] = co * g0 - sn * g1;
+      g[s + 1] = sn * g0 + co * g1;
+    }
   }
 }
 

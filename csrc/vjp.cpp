@@ -109,11 +109,12 @@ void dynamics_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* Rr, const T*
 // into a per-thread scratch (checkpointing): the autograd Function then saves only (q, qd, qdd) and the
 // forward is the fused rnea. With external wrenches fext (N, nb, 6) the joint forces include them (that
 // is all the q-derivative needs), and glam (N, nb, 6), when not null, receives the force cotangents
-// lambda (the cotangent of fext_b is -lambda_b: the caller negates).
+// lambda (the cotangent of fext_b is -lambda_b: the caller negates). With coordinates, gq is the cotangent
+// of the coordinates q (coordinate_map applied in the lanes) instead of the local tangent.
 template <typename T>
 void rnea_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, const T* qdd, const T* ba,
                      int64_t ba_stride, const T* gtau, const T* gF, const T* fext, T* gq, T* gqd, T* gqdd, T* glam,
-                     lanes::Flag& bad) {
+                     bool coordinates, lanes::Flag& bad) {
   const int64_t nb = m.nb, nv = m.nv;
   lanes::batch_for<T>(N, [&](auto tag, int64_t n0) {
     using V = typename decltype(tag)::type;
@@ -129,6 +130,7 @@ void rnea_vjp_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* qd, 
     forward_sample(m, qv, qdv, qddv, bav, static_cast<V*>(nullptr), static_cast<V*>(nullptr), Rr, pr, v, a, vp, ap,
                    static_cast<V*>(nullptr), fj, fext ? static_cast<const V*>(fv) : nullptr);
     dynamics_vjp_sample(m, Rr, pr, v, vp, ap, fj, qdv, gtau ? gtv : static_cast<V*>(nullptr), gFv, sc, oq, oqd, oqdd);
+    if (coordinates) coordinate_map(m, qv, oq);
     lanes::store(oq, nv, gq, nv, n0);
     lanes::store(oqd, nv, gqd, nv, n0);
     lanes::store(oqdd, nv, gqdd, nv, n0);
@@ -228,7 +230,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> link_vjp(const at::Tensor& ints, 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> rnea_vjp(
     const at::Tensor& ints, const at::Tensor& reals, const at::Tensor& q_, const at::Tensor& qd_,
     const at::Tensor& qdd_, const at::Tensor& base_acc_, const std::optional<at::Tensor>& g_tau,
-    const std::optional<at::Tensor>& g_F, const std::optional<at::Tensor>& f_ext_) {
+    const std::optional<at::Tensor>& g_F, const std::optional<at::Tensor>& f_ext_, bool coordinates) {
   const char* fn = "torch_cmtm.rnea_vjp";
   const StateInputs in = check_state_inputs(fn, ints, reals, q_, qd_, qdd_, base_acc_);
   const int64_t N = in.N, nv = in.nv, bas = in.ba_stride;
@@ -248,65 +250,25 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> rnea_vjp(
     auto P = [](const at::Tensor& t) { return t.data_ptr<scalar_t>(); };
     rnea_vjp_kernel<scalar_t>(m, N, P(q), P(qd), P(qdd), P(ba), bas, gt.defined() ? P(gt) : nullptr,
                               gF.defined() ? P(gF) : nullptr, fext.defined() ? P(fext) : nullptr, P(gq), P(gqd),
-                              P(gqdd), fext.defined() ? P(glam) : nullptr, bad);
+                              P(gqdd), fext.defined() ? P(glam) : nullptr, coordinates, bad);
   });
   TORCH_CHECK_VALUE(!bad, fn, ": q, qd, qdd or f_ext contains non-finite values (NaN or inf)");
   return {gq, gqd, gqdd, glam};
 }
 
-// Cotangent of the local tangent -> cotangent of the coordinates (autograd.tangent_to_coordinate_grad):
-// spherical g_r = Jr(r)^T g = g + b r x g + c r x (r x g); free [p, r]: g_p = exp(r) g_lin =
-// g + a r x g + b r x (r x g), g_r as spherical; a = sin t / t, b = (1 - cos t)/t^2, c = (t - sin t)/t^3.
-template <typename T>
-inline void rot_coeffs(const T* r, T& a, T& b, T& c) {
-  const T t2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
-  const T small = sizeof(T) == 8 ? T(1e-8) : T(1e-4);
-  if (t2 < small) {
-    a = T(1) - t2 / 6 + t2 * t2 / 120;
-    b = T(0.5) - t2 / 24 + t2 * t2 / 720;
-    c = T(1) / 6 - t2 / 120 + t2 * t2 / 5040;
-  } else {
-    const T t = std::sqrt(t2), s = std::sin(t), co = std::cos(t);
-    a = s / t;
-    b = (T(1) - co) / t2;
-    c = (t - s) / (t2 * t);
-  }
-}
-
-template <typename T>
-inline void rodrigues_apply(const T* r, T k1, T k2, const T* g, T* o) {  // g + k1 r x g + k2 r x (r x g)
-  T x[3], y[3];
-  sm::cross(r, g, x);
-  sm::cross(r, x, y);
-  for (int i = 0; i < 3; ++i) o[i] = g[i] + k1 * x[i] + k2 * y[i];
-}
-
+// Cotangent of the local tangent -> cotangent of the coordinates (recursion.h::coordinate_map), W samples
+// at a time.
 template <typename T>
 void coordinate_grad_kernel(const FlatModel<T>& m, int64_t N, const T* q, const T* g, T* out) {
-  const int64_t nb = m.nb, nv = m.nv;
-  at::parallel_for(0, N, kGrain, [&](int64_t begin, int64_t end) {
-    for (int64_t n = begin; n < end; ++n) {
-      const T *qn = q + nv * n, *gn = g + nv * n;
-      T* on = out + nv * n;
-      for (int64_t i = 0; i < nv; ++i) on[i] = gn[i];
-      for (int64_t b = 0; b < nb; ++b) {
-        const int64_t s = m.q_start[b];
-        T a, bb, c;
-        if (m.jtype[b] == SPHERICAL) {
-          rot_coeffs(qn + s, a, bb, c);
-          rodrigues_apply(qn + s, bb, c, gn + s, on + s);
-        } else if (m.jtype[b] == FREE) {
-          const T* r = qn + s + 3;
-          rot_coeffs(r, a, bb, c);
-          rodrigues_apply(r, a, bb, gn + s, on + s);
-          rodrigues_apply(r, bb, c, gn + s + 3, on + s + 3);
-        } else if (m.jtype[b] == PLANAR) {  // g_xy = R2(theta) g_lin (autograd.tangent_to_coordinate_grad)
-          const T co = std::cos(qn[s + 2]), si = std::sin(qn[s + 2]);
-          on[s] = co * gn[s] - si * gn[s + 1];
-          on[s + 1] = si * gn[s] + co * gn[s + 1];
-        }
-      }
-    }
+  const int64_t nv = m.nv;
+  lanes::batch_for<T>(N, [&](auto tag, int64_t n0) {
+    using V = typename decltype(tag)::type;
+    V* buf = lanes::scratch<V>(2 * nv);
+    V *qv = buf, *gv = buf + nv;
+    lanes::load(q, nv, n0, nv, qv);
+    lanes::load(g, nv, n0, nv, gv);
+    coordinate_map(m, qv, gv);
+    lanes::store(gv, nv, out, nv, n0);
   });
 }
 
@@ -394,7 +356,7 @@ TORCH_LIBRARY_FRAGMENT(torch_cmtm, m) {
         "Tensor fj, Tensor qd, Tensor? g_tau, Tensor? g_F) -> (Tensor, Tensor, Tensor)");
   m.def("coordinate_grad(Tensor ints, Tensor reals, Tensor q, Tensor g) -> Tensor");
   m.def("rnea_vjp(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor base_acc, Tensor? g_tau, "
-        "Tensor? g_F, Tensor? f_ext=None) -> (Tensor, Tensor, Tensor, Tensor)");
+        "Tensor? g_F, Tensor? f_ext=None, bool coordinates=False) -> (Tensor, Tensor, Tensor, Tensor)");
   m.def("link_vjp(Tensor ints, Tensor reals, Tensor q, Tensor qd, Tensor qdd, Tensor gR, Tensor gp, Tensor gv, "
         "Tensor ga) -> (Tensor, Tensor, Tensor)");
 }

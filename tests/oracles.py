@@ -227,3 +227,25 @@ def compare_with_pinocchio(model: "tc.Model", pm, n: int, seed: int):
     errs = {"tau": rel_err(tau, ref_tau)}
     errs.update({k: rel_err(getattr(fk, k).numpy(), ref[k]) for k in ref})
     return errs
+
+
+def every_joint_model(dtype=torch.float64):
+    """A builder model with every joint type: floating base, spherical, revolute (a non-unit axis),
+    prismatic and planar joints, a fixed child (merged) and a branch."""
+    b = tc.ModelBuilder(name="sph")
+    rng = np.random.default_rng(3)
+    for i in range(8):
+        A = rng.normal(size=(3, 3))
+        b.add_link(f"l{i}", mass=1.0 + i, com=rng.normal(size=3) * 0.1, inertia=A @ A.T * 0.01 + np.eye(3) * 0.01)
+    b.add_link("tip", mass=0.3, com=(0.0, 0.0, 0.05), inertia=np.eye(3) * 1e-3)
+    c, s = np.cos(0.3), np.sin(0.3)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    b.add_joint("s1", "spherical", "l0", "l1", xyz=(0, 0, 0.2), rot=rot)
+    b.add_joint("r2", "revolute", "l1", "l2", xyz=(0.1, 0, 0.2), axis=(0, 1, 1))
+    b.add_joint("s3", "spherical", "l2", "l3", xyz=(0, 0.1, 0.2))
+    b.add_joint("p4", "prismatic", "l3", "l4", xyz=(0, 0, 0.1), axis=(1, 0, 1), rot=rot.T)
+    b.add_joint("f5", "fixed", "l4", "tip", xyz=(0, 0, 0.1), rot=rot)
+    b.add_joint("r5", "revolute", "l0", "l5", xyz=(0, 0.3, 0), axis=(1, 0, 0))
+    b.add_joint("s6", "spherical", "l5", "l6", xyz=(0, 0.2, 0))
+    b.add_joint("pl7", "planar", "l6", "l7", xyz=(0.1, 0.1, 0), axis=(0.3, -0.2, 1.0), rot=rot)
+    return b.build(floating_base=True, dtype=dtype)

@@ -64,3 +64,43 @@ def test_gravity_cache_follows_in_place_edits():
     t0 = tc.inverse_dynamics(m, z, z, z)
     m.gravity[2] = -2 * 9.81
     assert torch.allclose(tc.inverse_dynamics(m, z, z, z), 2 * t0, rtol=1e-15, atol=0)
+
+
+class _Scale(torch.autograd.Function):
+    """A setup_context Function with a non-tensor argument and a default, as the library's are."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(x, k, offset=0.0):
+        return x * k + offset
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.k = inputs[1]
+        ctx.n = len(inputs)
+
+    @staticmethod
+    def backward(ctx, g):
+        return (g * ctx.k,) + (None,) * (ctx.n - 1)
+
+
+def test_apply_function_is_function_apply(gen):
+    """apply_function (the C apply without the per-call signature binding) gives apply's values, graph and
+    gradients, and inside torch.func transforms falls back to apply (vmap, grad, jacrev work)."""
+    x = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    a = x.clone().requires_grad_()
+    b = x.clone().requires_grad_()
+    ya = _Scale.apply(a, 3.0, 0.5)
+    yb = _compat.apply_function(_Scale, b, 3.0, 0.5)
+    assert torch.equal(ya, yb) and type(ya.grad_fn) is type(yb.grad_fn)
+    ya.square().sum().backward()
+    yb.square().sum().backward()
+    assert torch.equal(a.grad, b.grad)
+    with torch.no_grad():
+        assert _compat.apply_function(_Scale, x, 2.0, 0.0).grad_fn is None
+    f = lambda t: _compat.apply_function(_Scale, t, 2.0, 1.0).sin().sum()
+    torch.testing.assert_close(grad(f)(x[0]), 2.0 * torch.cos(2.0 * x[0] + 1.0), rtol=1e-15, atol=0)
+    torch.testing.assert_close(vmap(grad(f))(x), 2.0 * torch.cos(2.0 * x + 1.0), rtol=1e-15, atol=0)
+    torch.testing.assert_close(jacrev(lambda t: _compat.apply_function(_Scale, t, 2.0, 0.0))(x[0]),
+                               2.0 * torch.eye(3, dtype=torch.float64), rtol=0, atol=0)

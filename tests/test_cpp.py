@@ -17,7 +17,7 @@ from torch_cmtm import _cpp
 from torch_cmtm.algorithms import dynamics as dyn
 from torch_cmtm.algorithms import kinematics as kin
 
-from oracles import ROBOTS, erd_path, load_pair, record, rel_error, to_pin
+from oracles import ROBOTS, erd_path, every_joint_model, load_pair, record, rel_error, to_pin
 from oracles import random_state as random_state_np
 
 torch.set_num_threads(1)
@@ -88,33 +88,12 @@ def test_builds_agree():
 
 # ---- models -------------------------------------------------------------------------------------------
 
-def spherical_model(dtype=torch.float64):
-    """Floating base, spherical, revolute, prismatic and planar joints, a fixed child (merged) and a branch."""
-    b = tc.ModelBuilder(name="sph")
-    rng = np.random.default_rng(3)
-    for i in range(8):
-        A = rng.normal(size=(3, 3))
-        b.add_link(f"l{i}", mass=1.0 + i, com=rng.normal(size=3) * 0.1, inertia=A @ A.T * 0.01 + np.eye(3) * 0.01)
-    b.add_link("tip", mass=0.3, com=(0.0, 0.0, 0.05), inertia=np.eye(3) * 1e-3)
-    c, s = np.cos(0.3), np.sin(0.3)
-    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-    b.add_joint("s1", "spherical", "l0", "l1", xyz=(0, 0, 0.2), rot=rot)
-    b.add_joint("r2", "revolute", "l1", "l2", xyz=(0.1, 0, 0.2), axis=(0, 1, 1))
-    b.add_joint("s3", "spherical", "l2", "l3", xyz=(0, 0.1, 0.2))
-    b.add_joint("p4", "prismatic", "l3", "l4", xyz=(0, 0, 0.1), axis=(1, 0, 1), rot=rot.T)
-    b.add_joint("f5", "fixed", "l4", "tip", xyz=(0, 0, 0.1), rot=rot)
-    b.add_joint("r5", "revolute", "l0", "l5", xyz=(0, 0.3, 0), axis=(1, 0, 0))
-    b.add_joint("s6", "spherical", "l5", "l6", xyz=(0, 0.2, 0))
-    b.add_joint("pl7", "planar", "l6", "l7", xyz=(0.1, 0.1, 0), axis=(0.3, -0.2, 1.0), rot=rot)
-    return b.build(floating_base=True, dtype=dtype)
-
-
 _MODELS = {}
 
 
 def get_model(name, dtype=torch.float64):
     if name not in _MODELS:
-        _MODELS[name] = spherical_model() if name == "sph" else load_pair(name)[0]
+        _MODELS[name] = every_joint_model() if name == "sph" else load_pair(name)[0]
     m = _MODELS[name]
     return m if dtype == torch.float64 else m.to(dtype=dtype)
 
@@ -383,6 +362,29 @@ def test_extension_checks():
         C.mass_matrix(ints.int(), reals, q)
 
 
+def test_packing_flushes_subnormal_constants():
+    """A float32 cast of tiny model values (Talos' inertias hold products of ~1e-44) is subnormal, and every
+    multiplication by a subnormal costs a microcode assist (float32 Jacobians ran 1.5x slower): the packing
+    stores zeros for them. float64 packings keep their (normal) values; results are unchanged."""
+    tiny = torch.finfo(torch.float32).tiny
+    sub = lambda t: bool(((t != 0) & (t.abs() < tiny)).any())
+    talos32 = get_model("talos", torch.float32)
+    assert sub(talos32.M) and not sub(_cpp.packed(talos32)[1])
+    b = tc.ModelBuilder(name="tiny")
+    b.add_link("base", mass=1.0, com=(0, 0, 0), inertia=np.eye(3) * 0.01)
+    b.add_link("arm", mass=0.5, com=(0.1, 1e-40, 0), inertia=np.diag([0.01, 0.02, 0.03]) + 1e-41)
+    b.add_joint("j", "revolute", "base", "arm", xyz=(0, 0, 0.1), axis=(0, 1, 0))
+    m = b.build()
+    r64 = _cpp.packed(m)[1]
+    assert bool((r64.abs() == 1e-40).any()) or bool(((r64 != 0) & (r64.abs() < 1e-30)).any())
+    m32 = m.to(dtype=torch.float32)
+    assert sub(m32.M) and not sub(_cpp.packed(m32)[1])
+    q, qd, qdd, _ = random_state(m, (9,), torch.float64, seed=2)
+    tau64 = tc.inverse_dynamics(m, q, qd, qdd)
+    tau32 = tc.inverse_dynamics(m32, q.float(), qd.float(), qdd.float())
+    assert float((tau32.double() - tau64).abs().max()) <= 3e-6 * float(tau64.abs().max())
+
+
 def test_model_cache_and_inertia_check():
     """One packing, cached in one place (model._cpp), shared by the forward and derivative kernels."""
     from torch_cmtm import _cpp_derivatives as cd
@@ -505,12 +507,15 @@ def lane_kernels(m, q, qd, qdd, ba, g):
     return dict(states=tuple(bs), forces=tuple(fr), tau=_cpp.rnea(m, q, qd, qdd, ba),
                 F=_cpp.external_wrench(m, q, qd, qdd, ba), links=tuple(links), H=_cpp.mass_matrix(m, q),
                 rnea_vjp=(tangent_to_coordinate_grad(m, q, gq), gqd, gqdd),
+                rnea_vjp_coordinates=cd.rnea_vjp(m, q, qd, qdd, ba, g["tau"], g["F"], coordinates=True),
+                coordinate_grad=cd.coordinate_grad(m, q, g["tau"]),
                 link_vjp=(tangent_to_coordinate_grad(m, q, lq), lqd, lqdd), jac=(dtau, dF))
 
 
 def lane_reference(m, q, qd, qdd, ba, g):
     """The same from the pure-torch reference; the VJPs by autograd through it (coordinates q)."""
     from torch_cmtm.algorithms import derivatives as der
+    from torch_cmtm.autograd import tangent_to_coordinate_grad
 
     out = all_outputs(m, q, qd, qdd, ba, None)
     del out["links"]
@@ -519,6 +524,9 @@ def lane_reference(m, q, qd, qdd, ba, g):
     tau, F = dyn.torques_from(m, fr.fj), dyn.external_wrench_from(m, bs, fr.fj)
     gs = torch.autograd.grad((tau * g["tau"]).sum() + (F * g["F"]).sum(), xs, allow_unused=True)
     out["rnea_vjp"] = tuple(torch.zeros_like(x) if y is None else y for x, y in zip(xs, gs))
+    out["rnea_vjp_coordinates"] = out["rnea_vjp"]  # the map to coordinates inside the kernel
+    with tc.use_backend("torch"):
+        out["coordinate_grad"] = tangent_to_coordinate_grad(m, q, g["tau"])
     L = len(m.link_names)
     xs = [t.clone().requires_grad_(True) for t in (q, qd, qdd)]
     R, p, v, a = ref_links(m, *xs)

@@ -103,8 +103,8 @@ def test_threads_compute_with_their_own_switches(gen):
     for t in threads:
         t.join()
     assert len(res) == 2
-    assert "DynamicsFn" in res["auto", "analytic"][2]  # the analytic backward ...
-    assert "DynamicsFn" not in res["torch", "autograd"][2]  # ... and autograd through the torch recursion
+    assert res["auto", "analytic"][2] == "RneaFnBackward"  # the analytic backward (the kernels' fast path) ...
+    assert "Fn" not in res["torch", "autograd"][2]  # ... and autograd through the torch recursion
     for tau, g, _ in res.values():
         torch.testing.assert_close(tau, ref_tau, rtol=0, atol=1e-13)
         torch.testing.assert_close(g, ref_grad, rtol=0, atol=1e-12)

@@ -17,6 +17,11 @@ Why they are needed:
 - Cached tensors derived from a model attribute (the base acceleration ``[-g; 0]`` from
   ``model.gravity``) are rebuilt when the attribute is modified in place; :func:`tensor_version` reads
   ``Tensor._version``, the in-place modification counter autograd keeps.
+- ``torch.autograd.Function.apply`` of a Function with ``setup_context`` binds the arguments to the
+  signature of ``forward`` with ``inspect.signature`` on every call (~19 us, more than a Panda
+  ``inverse_dynamics``). :func:`apply_function` passes every argument explicitly and calls the C
+  implementation behind it (``torch._C._FunctionBase.apply``) directly, outside ``torch.func`` transforms
+  and ``torch.compile`` tracing (which keep the public ``apply``).
 
 A torch upgrade that moves any of these breaks this module only (``tests/test_compat.py`` checks each
 shim on plain, grad-requiring and ``vmap``/``jacrev``-wrapped tensors).
@@ -26,7 +31,7 @@ from __future__ import annotations
 import torch
 
 __all__ = ["is_functorch_wrapped", "in_functorch_transform", "tensor_version", "is_grad_tracking",
-           "functorch_unwrap"]
+           "functorch_unwrap", "apply_function"]
 
 
 #: ``is_functorch_wrapped(t) -> bool``: whether ``t`` is a tensor wrapped by a ``torch.func`` transform (its
@@ -54,3 +59,16 @@ def is_grad_tracking(t: torch.Tensor) -> bool:
 def functorch_unwrap(t: torch.Tensor) -> torch.Tensor:
     """The tensor one ``torch.func`` wrapper level below ``t``."""
     return torch._C._functorch.get_unwrapped(t)
+
+
+_unwrap_if_dead = torch._C._functorch.unwrap_if_dead
+
+
+def apply_function(cls, *args):
+    """``cls.apply(*args)`` for a ``torch.autograd.Function`` subclass ``cls`` with ``setup_context``, every
+    argument of ``forward`` given positionally (defaults included), without the per-call signature binding."""
+    if torch._C._are_functorch_transforms_active() or torch.compiler.is_compiling():
+        return cls.apply(*args)
+    # what Function.apply does after binding: dead torch.func wrappers unwrapped, then the C apply
+    args = tuple(_unwrap_if_dead(a) if isinstance(a, torch.Tensor) else a for a in args)
+    return super(torch.autograd.Function, cls).apply(*args)

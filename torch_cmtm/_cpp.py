@@ -87,6 +87,7 @@ if _C is not None:
     _rnea_op, _wrench_op = _OPS.rnea.default, _OPS.external_wrench.default
     _forward_op, _links_op, _mass_op = _OPS.forward.default, _OPS.link_kinematics.default, _OPS.mass_matrix.default
     _rnea_call = _rnea_op._op  # the C++ callable behind the overload (one Python frame less per call)
+    _rnea_vjp_call = _OPS.rnea_vjp.default._op
 
 
 def available() -> bool:
@@ -151,6 +152,10 @@ def _pack(m) -> Tuple[torch.Tensor, torch.Tensor]:
                       d(m.M).reshape(nb, 36)), 1)
     link = torch.cat((d(m.link_R).reshape(nl, 9), d(m.link_p).reshape(nl, 3)), 1)
     reals = torch.cat((body.reshape(-1), link.reshape(-1))).contiguous()
+    # subnormal constants (float32 casts of URDF inertias: Talos has products of 1e-44) become zeros: a
+    # multiplication by one costs a microcode assist of ~100 cycles (2x slower float32 Jacobians) for a
+    # change far below the dtype's resolution
+    reals = torch.where(reals.abs() < torch.finfo(reals.dtype).tiny, torch.zeros((), dtype=reals.dtype), reals)
     _OPS.check_model(ints, reals)
     return ints, reals
 
@@ -291,22 +296,25 @@ def mass_matrix(m, q):
 
 
 _FLOATS = (torch.float32, torch.float64)
-_backend = None  # torch_cmtm.backend, bound on first use (it imports this module)
+_backend = _RneaFn = None  # torch_cmtm.backend and autograd.RneaFn, bound on first use (they import this module)
 
 
 def rnea_fast(model, q, qd, qdd):
-    """``inverse_dynamics`` with the model's gravity when nothing but the kernel is needed, else None.
+    """``inverse_dynamics`` with the model's gravity on the kernels alone when it can, else None.
 
-    The common call (CPU tensors of one float dtype and the same shape, nothing to differentiate, no
-    torch.func transform, the C++ backend on) skips the general validation: the shape and dtype tests
-    here are the same, and the kernel itself rejects non-finite values (a ValueError, on which this returns
-    None so that the full path names the offending input). The kernel takes one state (nv,) or a batch
-    (N, nv) as they are; other batch shapes are flattened. Any other call returns None.
+    The common call (CPU tensors of one float dtype and the same shape, no torch.func transform, the C++
+    backend on, no gradient w.r.t. the inertial parameters) skips the general validation: the shape and
+    dtype tests here are the same, and the kernel itself rejects non-finite values (a ValueError, on which
+    this returns None so that the full path names the offending input). The kernel takes one state (nv,)
+    or a batch (N, nv) as they are; other batch shapes are flattened. With a gradient to record (analytic
+    gradient mode) the call goes through :class:`torch_cmtm.autograd.RneaFn` (one kernel forward, one
+    kernel backward). Any other call returns None.
     """
-    global _backend
+    global _backend, _RneaFn
     if _backend is None:
         from . import backend as _b
-        _backend = _b
+        from .autograd import RneaFn
+        _backend, _RneaFn = _b, RneaFn
     if _backend._STATE.backend == "torch" or _C is None or _forced_torch or type(model) is not Model:
         return None
     T = torch.Tensor
@@ -317,8 +325,13 @@ def rnea_fast(model, q, qd, qdd):
     if (not shape or shape[-1] != nv or nv != model.nq or nv == 0 or qd.shape != shape or qdd.shape != shape
             or qd.dtype is not dt or qdd.dtype is not dt or not (q.is_cpu and qd.is_cpu and qdd.is_cpu)):
         return None
-    if (q.requires_grad or qd.requires_grad or qdd.requires_grad or model.M.requires_grad) and torch.is_grad_enabled():
-        return None  # a gradient to record (w.r.t. the state, or the inertial parameters behind model.M)
+    grad = False
+    if torch.is_grad_enabled():
+        if model.M.requires_grad:
+            return None  # a gradient w.r.t. the inertial parameters behind model.M: the general path
+        grad = q.requires_grad or qd.requires_grad or qdd.requires_grad
+        if grad and _backend._STATE.grad_mode != "analytic":
+            return None
     if in_functorch_transform():
         return None
     m = model
@@ -329,6 +342,11 @@ def rnea_fast(model, q, qd, qdd):
     ints, reals = packed(m)
     ba = base_acc_row(m)
     try:
+        if grad:
+            if len(shape) == 2:
+                return _RneaFn.apply(q, qd, qdd, (ints, reals, ba))
+            flat = (x.reshape(-1, nv) for x in (q, qd, qdd))
+            return _RneaFn.apply(*flat, (ints, reals, ba)).reshape(shape)
         if len(shape) <= 2:
             return _rnea_call(ints, reals, q, qd, qdd, ba)
         tau = _rnea_call(ints, reals, q.reshape(-1, nv), qd.reshape(-1, nv), qdd.reshape(-1, nv), ba)

@@ -127,9 +127,12 @@ def _state_args(fn: str, model: Model, q, qd, qdd, base_acc):
 
 
 def rnea_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, base_acc: torch.Tensor,
-             g_tau: Optional[torch.Tensor], g_F: Optional[torch.Tensor], f_ext: Optional[torch.Tensor] = None):
+             g_tau: Optional[torch.Tensor], g_F: Optional[torch.Tensor], f_ext: Optional[torch.Tensor] = None,
+             coordinates: bool = False):
     """:func:`dynamics_vjp` from the inputs: each sample's forward states are recomputed in a scratch
     buffer (checkpointing), so the autograd Function saves only (q, qd, qdd). Each result is (..., nv).
+    With ``coordinates`` the q-cotangent is that of the coordinates (:func:`coordinate_grad` applied in the
+    kernel), else of the local tangent.
 
     With external wrenches ``f_ext`` (..., nb, 6) (body frame, subtracted from the inertial forces) a fourth
     result is returned: their cotangent ``g_fext`` (..., nb, 6) (minus the force cotangents lambda of
@@ -138,7 +141,7 @@ def rnea_vjp(model: Model, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor,
     gt = None if g_tau is None else F("g_tau", g_tau, (model.nv,))
     gF = None if g_F is None else F("g_F", g_F, (6,))
     fe = None if f_ext is None else F("f_ext", f_ext, (model.nb, 6))
-    gq, gqd, gqdd, lam = torch.ops.torch_cmtm.rnea_vjp(*args, gt, gF, fe)
+    gq, gqd, gqdd, lam = torch.ops.torch_cmtm.rnea_vjp(*args, gt, gF, fe, bool(coordinates))
     out = tuple(o.reshape(batch + (model.nv,)) for o in (gq, gqd, gqdd))
     return out if f_ext is None else out + (-lam.reshape(batch + (model.nb, 6)),)
 

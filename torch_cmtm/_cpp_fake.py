@@ -59,7 +59,7 @@ def register() -> None:
         return new(q, q.shape[0], q.shape[1], q.shape[1])
 
     @reg("rnea_vjp")
-    def _rnea_vjp(ints, reals, q, qd, qdd, base_acc, g_tau, g_F, f_ext=None):  # lambda only with f_ext
+    def _rnea_vjp(ints, reals, q, qd, qdd, base_acc, g_tau, g_F, f_ext=None, coordinates=False):  # lambda only with f_ext
         lam = new(qd, 0) if f_ext is None else e(f_ext)
         return three(qd) + (lam,)
 

@@ -5,6 +5,7 @@ The Functions:
     anything a user builds on top compose by ordinary autograd (those are closed-form, not recursions);
     :class:`LinkKinematicsFn` is its fused form for link frames on the C++ path (forward kinematics);
   - :class:`DynamicsFn` (q, qd, qdd[, f_ext]; base acceleration) -> (tau, F_ex); the ZMP composes on F_ex;
+    :class:`RneaFn` is its lean form for the common ``inverse_dynamics`` call on the C++ kernels;
   - :class:`ForwardDynamicsFn` (q, qd, tau, f_ext) -> qdd (the articulated-body algorithm), whose backward
     is one ``M^-1`` solve and one inverse-dynamics VJP;
   - :class:`MassMatrixFn` and :class:`MassMatrixInverseFn`: ``M(q)`` and ``M(q)^-1``.
@@ -29,7 +30,7 @@ from .algorithms.dynamics import Forces
 from .algorithms.kinematics import BodyStates
 from .model import FREE, PLANAR, SPHERICAL, Model
 
-__all__ = ["KinematicsFn", "LinkKinematicsFn", "DynamicsFn", "ForwardDynamicsFn", "MassMatrixFn",
+__all__ = ["KinematicsFn", "LinkKinematicsFn", "DynamicsFn", "RneaFn", "ForwardDynamicsFn", "MassMatrixFn",
            "MassMatrixInverseFn", "RegressorFn", "tangent_to_coordinate_grad", "coordinate_jacobian"]
 
 
@@ -219,19 +220,47 @@ class DynamicsFn(torch.autograd.Function):
         impl = _forward_impl()
         g_fext = None
         if ctx.recompute and impl.fused_dynamics_ok(q, qd, qdd, g_tau, g_F, f_ext):
-            out = impl._cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext)
-            gq, gqd, gqdd = out[:3]
-            g_fext = out[3] if f_ext is not None else None
+            # the kernel maps the q-cotangent to the coordinates itself
+            out = impl._cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext, coordinates=True)
+            grads = out[:3] + (None, None, None)
+            return grads + ((out[3],) if ctx.n_inputs > 6 else ())
+        if ctx.recompute:  # saved nothing (C++ forward) but cannot use the C++ backward here
+            bs, fr = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
         else:
-            if ctx.recompute:  # saved nothing (C++ forward) but cannot use the C++ backward here
-                bs, fr = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
-            else:
-                bs, fr = BodyStates(*saved[:8]), Forces(None, saved[8])
-            gq, gqd, gqdd = impl.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
-            if f_ext is not None and ctx.needs_input_grad[6]:
-                g_fext = impl.f_ext_vjp(m, bs, g_tau, g_F)
+            bs, fr = BodyStates(*saved[:8]), Forces(None, saved[8])
+        gq, gqd, gqdd = impl.dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+        if f_ext is not None and ctx.needs_input_grad[6]:
+            g_fext = impl.f_ext_vjp(m, bs, g_tau, g_F)
         grads = (tangent_to_coordinate_grad(m, q, gq), gqd, gqdd, None, None, None)
         return grads + ((g_fext,) if ctx.n_inputs > 6 else ())
+
+
+class RneaFn(torch.autograd.Function):
+    """(q, qd, qdd) -> tau on the C++ kernels for the common call of :func:`torch_cmtm.inverse_dynamics`
+    (``_cpp.rnea_fast``): (N, nv) CPU tensors of the model's dtype, already checked, the model's gravity, no
+    external wrenches, eager mode outside torch.func. ``kernel_args`` is the model's ``(ints, reals,
+    base_acc)``. The forward is one rnea kernel and saves only the inputs; the backward is one rnea_vjp
+    kernel, which recomputes the forward states and maps the q-cotangent to the coordinates in its lanes.
+    :class:`DynamicsFn` is the general form (any device, f_ext, F_ex, torch.func, torch.compile); the two
+    compute the same numbers with the same kernels (tested)."""
+
+    @staticmethod
+    def forward(ctx, q, qd, qdd, kernel_args):
+        """tau (N, nv): the rnea kernel."""
+        ctx.kernel_args = kernel_args
+        ctx.save_for_backward(q, qd, qdd)
+        ints, reals, ba = kernel_args
+        return _forward_impl()._cpp._rnea_call(ints, reals, q, qd, qdd, ba)
+
+    @staticmethod
+    def backward(ctx, g_tau):
+        """The VJP of tau in the coordinates of q (the rnea_vjp kernel)."""
+        _check_no_double_backward(g_tau)
+        q, qd, qdd = ctx.saved_tensors
+        ints, reals, ba = ctx.kernel_args
+        gq, gqd, gqdd, _ = _forward_impl()._cpp._rnea_vjp_call(ints, reals, q, qd, qdd, ba, g_tau, None, None,
+                                                                 True)
+        return gq, gqd, gqdd, None
 
 
 class ForwardDynamicsFn(torch.autograd.Function):
@@ -274,7 +303,7 @@ class ForwardDynamicsFn(torch.autograd.Function):
         lam = impl.minv_apply(m, q, g_qdd, factors=fac)
         out = impl.rnea_vjp(m, q, qd, qdd, base_acc, lam, None, f_ext)
         g_fext = -out[3] if f_ext is not None else None
-        return -tangent_to_coordinate_grad(m, q, out[0]), -out[1], lam, None, None, g_fext
+        return -out[0], -out[1], lam, None, None, g_fext
 
 
 class MassMatrixFn(torch.autograd.Function):
@@ -303,8 +332,7 @@ class MassMatrixFn(torch.autograd.Function):
         """``d<G, M(q)>/dq``, mapped to the coordinates passed."""
         _check_no_double_backward(G)
         (q,) = ctx.saved_tensors
-        gq = _forward_impl().mass_matrix_vjp(ctx.model, q, G)
-        return tangent_to_coordinate_grad(ctx.model, q, gq), None
+        return _forward_impl().mass_matrix_vjp(ctx.model, q, G), None
 
 
 class MassMatrixInverseFn(torch.autograd.Function):
@@ -332,8 +360,7 @@ class MassMatrixInverseFn(torch.autograd.Function):
         _check_no_double_backward(G)
         q, Minv = ctx.saved_tensors
         GM = -(Minv.transpose(-1, -2) @ G @ Minv.transpose(-1, -2))
-        gq = _forward_impl().mass_matrix_vjp(ctx.model, q, GM)
-        return tangent_to_coordinate_grad(ctx.model, q, gq), None
+        return _forward_impl().mass_matrix_vjp(ctx.model, q, GM), None
 
 
 class RegressorFn(torch.autograd.Function):

@@ -24,7 +24,7 @@ import torch
 from . import _cpp
 from . import _cpp_derivatives as _cppd
 from . import _cpp_regressor as _cppr
-from ._compat import functorch_unwrap, is_functorch_wrapped, is_grad_tracking
+from ._compat import apply_function, functorch_unwrap, is_functorch_wrapped, is_grad_tracking
 from .algorithms import derivatives as der
 from .algorithms import dynamics as dyn
 from .algorithms import regressor as reg
@@ -300,7 +300,7 @@ def body_kinematics(m, q, qd, qdd, base_acc=None) -> BodyStates:
         return body_states(m, q, qd, qdd, ba)
     if _needs_grad(q, qd, qdd):
         from .autograd import KinematicsFn
-        return BodyStates(*KinematicsFn.apply(q, qd, qdd, m, ba))
+        return BodyStates(*apply_function(KinematicsFn, q, qd, qdd, m, ba))
     return forward_states(m, q, qd, qdd, ba, False)[0]
 
 
@@ -333,7 +333,7 @@ def link_kinematics(m, q, qd, qdd):
             return _cpp.link_kinematics(m, q, qd, qdd)
     elif not _twin(q, qd, qdd) and fused_dynamics_ok(q, qd, qdd):
         from .autograd import LinkKinematicsFn
-        return LinkKinematicsFn.apply(q, qd, qdd, m)
+        return apply_function(LinkKinematicsFn, q, qd, qdd, m)
     return link_states(m, body_kinematics(m, q, qd, qdd))
 
 
@@ -345,7 +345,7 @@ def _dynamics(m, q, qd, qdd, base_acc, which="both", f_ext=None):
         return dyn.torques_from(m, fj), dyn.external_wrench_from(m, bs, fj)
     from .autograd import DynamicsFn
     args = (q, qd, qdd, m, base_acc, which) + (() if f_ext is None else (f_ext,))
-    out = DynamicsFn.apply(*args)
+    out = apply_function(DynamicsFn, *args)
     return out[0], out[1]
 
 
@@ -406,7 +406,7 @@ def regressor(m, q, qd, qdd, base_acc, kind):
         return reg.regressor_from_states(m, body_states(m, q, qd, qdd, base_acc), kind)
     if _needs_grad(q, qd, qdd):
         from .autograd import RegressorFn
-        return RegressorFn.apply(q, qd, qdd, m, base_acc, kind)
+        return apply_function(RegressorFn, q, qd, qdd, m, base_acc, kind)
     return regressor_values(m, q, qd, qdd, base_acc, kind)
 
 
@@ -421,8 +421,8 @@ def mass_matrix_values(m, q):
 
 
 def mass_matrix_vjp(m, q, G):
-    """``d<G, M(q)>/dq`` (tangent, (..., nv)): ``M_ij = tau_i(q, 0, e_j)`` (no gravity), so the sum over j of
-    the inverse-dynamics VJPs at ``(q, 0, e_j)`` with cotangents ``G[:, j]``, batched over j."""
+    """``d<G, M(q)>/dq`` (coordinates of q, (..., nq)): ``M_ij = tau_i(q, 0, e_j)`` (no gravity), so the sum
+    over j of the inverse-dynamics VJPs at ``(q, 0, e_j)`` with cotangents ``G[:, j]``, batched over j."""
     nv = m.nv
     if nv == 0:
         return q.new_zeros(q.shape)
@@ -442,7 +442,7 @@ def mass_matrix(m, q):
         z = q.new_zeros(q.shape[:-1] + (m.nv,))
         return dyn.mass_matrix_from(m, body_states(m, q, z, z, _zero_acc(q)))
     from .autograd import MassMatrixFn
-    return MassMatrixFn.apply(q, m)
+    return apply_function(MassMatrixFn, q, m)
 
 
 def mass_matrix_inverse(m, q):
@@ -461,7 +461,7 @@ def mass_matrix_inverse(m, q):
     if not _needs_grad(q):
         with torch.no_grad():
             return MassMatrixInverseFn.forward(q, m)
-    return MassMatrixInverseFn.apply(q, m)
+    return apply_function(MassMatrixInverseFn, q, m)
 
 
 # ---- forward dynamics ---------------------------------------------------------------------------------
@@ -515,13 +515,16 @@ def minv_apply(m, q, x, fn="forward_dynamics", factors=None):
 
 
 def rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext=None):
-    """VJP of (tau, F_ex) at (q, qd, qdd[, f_ext]) w.r.t. (dq tangent, qd, qdd[, f_ext]) from the inputs:
-    the fused C++ kernel when it applies, else one torch forward pass and the reference VJP."""
+    """VJP of (tau, F_ex) at (q, qd, qdd[, f_ext]) w.r.t. (q, qd, qdd[, f_ext]) from the inputs (the
+    q-cotangent in the coordinates of q): the fused C++ kernel when it applies, else one torch forward pass
+    and the reference VJP."""
     if fused_dynamics_ok(q, qd, qdd, g_tau, g_F, f_ext):
-        return _cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext)
+        return _cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext, coordinates=True)
+    from .autograd import tangent_to_coordinate_grad
     bs, fr = forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
-    out = dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
-    return out if f_ext is None else tuple(out) + (f_ext_vjp(m, bs, g_tau, g_F),)
+    gq, gqd, gqdd = dynamics_vjp(m, bs, fr, qd, g_tau, g_F)
+    out = (tangent_to_coordinate_grad(m, q, gq), gqd, gqdd)
+    return out if f_ext is None else out + (f_ext_vjp(m, bs, g_tau, g_F),)
 
 
 def forward_dynamics(m, q, qd, tau, base_acc, f_ext=None):
@@ -544,7 +547,7 @@ def forward_dynamics(m, q, qd, tau, base_acc, f_ext=None):
         singular_bodies_error(m, "forward_dynamics", singular)
         return qdd
     from .autograd import ForwardDynamicsFn
-    return ForwardDynamicsFn.apply(q, qd, tau, m, base_acc, f_ext)[0]
+    return apply_function(ForwardDynamicsFn, q, qd, tau, m, base_acc, f_ext)[0]
 
 
 def mass_matrix_solve(m, M, B, alpha=1.0, with_inverse=False, fn="mass_matrix_inverse"):

@@ -548,7 +548,7 @@ class Model:
             elif t == FREE:
                 K = torch.eye(6, dtype=dt, device=dev)
             elif t == PLANAR:  # [u1 u2 0; 0 0 n], the in-plane axes from planar_basis(n)
-                u1, u2 = planar_basis(ax.cpu().double().numpy())
+                u1, u2 = planar_basis(ax.tolist())  # tolist: also inside torch.func transforms
                 K = torch.zeros(6, 3, dtype=dt, device=dev)
                 K[:3, 0] = torch.as_tensor(u1, dtype=dt)
                 K[:3, 1] = torch.as_tensor(u2, dtype=dt)

@@ -6,7 +6,7 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from ._compat import is_functorch_wrapped
+from ._compat import in_functorch_transform, is_functorch_wrapped
 from .model import _PARAMS, Model
 
 __all__ = ["check_state", "model_for", "gravity_acc", "base_acc_row", "check_f_ext"]
@@ -24,10 +24,11 @@ def _wrapped(t: torch.Tensor) -> bool:
 
 def _all_finite(x: torch.Tensor) -> bool:
     """No NaN/inf in x (always true while torch.compile traces: the check needs values). CPU tensors are
-    checked through a zero-copy numpy view (a few us cheaper per call than two torch ops)."""
+    checked through a zero-copy numpy view (a few us cheaper per call than two torch ops), except inside a
+    torch.func gradient transform, where even a plain tensor's ``detach()`` is wrapped (no numpy view)."""
     if _compiling():
         return True
-    if x.device.type == "cpu":
+    if x.device.type == "cpu" and not in_functorch_transform():
         return bool(np.isfinite(x.detach().numpy()).all())
     return bool(torch.isfinite(x).all())
 
