@@ -39,8 +39,10 @@ Stages (torch_cmtm.optim, ``inner="batched_lbfgs"``: one L-BFGS per start, so st
 penalty scales do not slow each other down): (1) penalty method from random shape loops, 201 samples,
 the starts split over two worker processes (both cores); (2, off by default) augmented Lagrangian on
 201 samples; (3) augmented Lagrangian from the best start on 401 samples. Inside the optimiser the
-limits are tightened by small margins so the true ones hold on every sample and between samples (a
-4001-sample check is printed).
+limits are tightened by small margins so the true ones hold on every sample and, usually, between
+samples; when the 4001-sample check finds one broken between the samples (a torque peak narrower than the
+grid), stage 3 runs again from its solution on a grid twice as fine (``--refine``, at most twice). The
+4001-sample check is printed.
 
     python examples/spherical_arm.py --out traj.npz --fig-dir figs
 """
@@ -714,6 +716,9 @@ def main(argv=None):
     ap.add_argument("--stage2-outer", type=int, default=0, help="augmented-Lagrangian updates in stage 2 (0: skip)")
     ap.add_argument("--final-outer", type=int, default=12, help="augmented-Lagrangian updates in stage 3")
     ap.add_argument("--final-iters", type=int, default=60, help="L-BFGS iterations per update in stage 3")
+    ap.add_argument("--refine", type=int, default=2,
+                    help="grid doublings of stage 3 at most, while the 4001-sample check finds a limit broken "
+                         "between the samples (0: none)")
     ap.add_argument("--init-shape", default=None,
                     help="start from saved shape control points (.pt) and run only the final stage")
     ap.add_argument("--save-shape", default=None, help="save the solved shape control points (.pt)")
@@ -792,6 +797,16 @@ def main(argv=None):
     prob.load_state(st)
     print("stage 3: augmented Lagrangian, 401 samples", flush=True)
     run_stage("stage 3", prob, "al", W_POLISH, final_outer, final_iters)
+    for _ in range(args.refine):  # mesh refinement: a limit broken between the samples is enforced on more
+        dense = prob.samples(0, 4000)
+        _, ok_d = constraint_report(model, dense["t"], dense["q"], dense["qd"], dense["qdd"])
+        broken = [k for k, v in ok_d.items() if not v]
+        if not broken:
+            break
+        prob.set_grid(2 * prob.N)
+        print(f"4001-sample check: {'; '.join(broken)} broken between the samples: stage 3 again on "
+              f"{prob.N + 1} samples", flush=True)
+        run_stage(f"stage 3, {prob.N + 1} samples", prob, "al", W_POLISH, max(2, final_outer // 3), final_iters)
     solve_time = time.perf_counter() - t_solve
     solve_cpu = time.process_time() - c_solve + (timings["stage 1"][1] - stage1_parent_cpu
                                                  if "stage 1" in timings else 0.0)

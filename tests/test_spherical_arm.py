@@ -276,3 +276,35 @@ def test_shortened_run_meets_every_constraint(quick_run, model):
     rows, ok = sa.constraint_report(model, t, q, qd, qdd)
     assert all(ok.values()), rows
     assert (d / "figs" / "base_torque.png").exists() and (d / "figs" / "snapshots.png").exists()
+
+
+def test_refinement_reruns_stage_3_on_a_finer_grid(monkeypatch, tmp_path, capsys):
+    """When the 4001-sample check finds a limit broken between the samples, stage 3 runs again from its
+    solution on a grid twice as fine, at most ``--refine`` times, and not at all when the check passes
+    (the stages are stubbed here: this checks the control flow, the full run checks the result)."""
+    grids = []
+
+    def fake_stage(prob, method, weights, outer, iters, verbose=True, inner="batched_lbfgs", stop=None):
+        grids.append(prob.N)
+        return sa.StageResult(converged=True, cost=torch.zeros(1), violation=torch.zeros(1), n_outer=1, n_evals=1), 0
+
+    real = sa.constraint_report
+    verdicts = iter([False, False, False])
+
+    def report(model, t, q, qd, qdd, tau=None):
+        rows, ok = real(model, t, q, qd, qdd, tau)
+        if len(t) == 4001 and next(verdicts, True) is False:
+            ok = dict(ok, **{"max |tau| joints 2-5 [Nm]": False})  # as if a torque peak fell between samples
+        return rows, ok
+
+    monkeypatch.setattr(sa, "solve_stage", fake_stage)
+    monkeypatch.setattr(sa, "constraint_report", report)
+    sa.main(["--quick", "--no-mujoco", "--no-progress", "--refine", "2"])
+    assert grids == [400, 800, 1600]
+    out = capsys.readouterr().out
+    assert out.count("joints 2-5 [Nm] broken between the samples: stage 3 again") == 2
+    assert "stage 3 again on 801 samples" in out and "stage 3 again on 1601 samples" in out
+    grids.clear()
+    verdicts = iter([])
+    sa.main(["--quick", "--no-mujoco", "--no-progress"])
+    assert grids == [400]  # the check passes: no refinement
