@@ -49,12 +49,14 @@ def _ext_modules():
     base = BuildExtension.with_options(use_ninja=True)
 
     class BuildVariants(base):
-        """One object folder per variant (the same sources are compiled with different flags): switching
-        variants then rebuilds only what changed."""
+        """One object folder per variant (the same sources are compiled with different flags), kept in the
+        checkout's build/ folder even when pip builds an editable install in a temporary one: ninja then
+        recompiles only what changed (a repeated `pip install --no-build-isolation -e .` takes seconds, not
+        the three minutes of a full build)."""
 
         def build_extension(self, ext):
             temp = self.build_temp
-            self.build_temp = os.path.join(temp, ext.name.rsplit(".", 1)[-1])
+            self.build_temp = os.path.join(HERE, "build", "objects", ext.name.rsplit(".", 1)[-1])
             try:
                 super().build_extension(ext)
             finally:
