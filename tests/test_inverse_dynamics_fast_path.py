@@ -136,3 +136,18 @@ def test_inertial_parameter_gradients_skip_the_fast_path():
     (g,) = torch.autograd.grad(tau.sum(), phi)
     Y = tc.identification.joint_torque_regressor(m, q, qd, qdd)
     torch.testing.assert_close(g, Y.sum((0, 1)), rtol=1e-12, atol=1e-12)
+
+
+def test_general_path_with_an_explicit_none_f_ext():
+    """DynamicsFn given ``f_ext=None`` explicitly (as torch.compile's argument binding does) returns no
+    gradient for it and the same gradients as without it."""
+    from torch_cmtm.autograd import DynamicsFn
+    from torch_cmtm.validation import gravity_acc
+
+    m = _model("talos")
+    q, qd, qdd = _inputs(m, (4,), torch.float64, seed=9)
+    ba = gravity_acc(m, None, q)
+    g7 = torch.autograd.grad(DynamicsFn.apply(q, qd, qdd, m, ba, "tau", None)[0].square().sum(), (q, qd, qdd))
+    g6 = torch.autograd.grad(DynamicsFn.apply(q, qd, qdd, m, ba, "tau")[0].square().sum(), (q, qd, qdd))
+    for a, b in zip(g7, g6):
+        assert torch.equal(a, b)

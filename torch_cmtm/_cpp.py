@@ -153,7 +153,7 @@ def _pack(m) -> Tuple[torch.Tensor, torch.Tensor]:
     link = torch.cat((d(m.link_R).reshape(nl, 9), d(m.link_p).reshape(nl, 3)), 1)
     reals = torch.cat((body.reshape(-1), link.reshape(-1))).contiguous()
     # subnormal constants (float32 casts of URDF inertias: Talos has products of 1e-44) become zeros: a
-    # multiplication by one costs a microcode assist of ~100 cycles (2x slower float32 Jacobians) for a
+    # multiplication by one costs a microcode assist of ~100 cycles (1.5x slower float32 Jacobians) for a
     # change far below the dtype's resolution
     reals = torch.where(reals.abs() < torch.finfo(reals.dtype).tiny, torch.zeros((), dtype=reals.dtype), reals)
     _OPS.check_model(ints, reals)

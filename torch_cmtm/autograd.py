@@ -223,7 +223,7 @@ class DynamicsFn(torch.autograd.Function):
             # the kernel maps the q-cotangent to the coordinates itself
             out = impl._cppd.rnea_vjp(m, q, qd, qdd, base_acc, g_tau, g_F, f_ext, coordinates=True)
             grads = out[:3] + (None, None, None)
-            return grads + ((out[3],) if ctx.n_inputs > 6 else ())
+            return grads + ((out[3] if f_ext is not None else None,) if ctx.n_inputs > 6 else ())
         if ctx.recompute:  # saved nothing (C++ forward) but cannot use the C++ backward here
             bs, fr = impl.forward_states(m, q, qd, qdd, base_acc, with_forces=True, f_ext=f_ext)
         else:
