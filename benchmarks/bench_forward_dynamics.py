@@ -27,6 +27,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, os.path.join(os.path.dirname(HERE), "tests"))
 
+import common  # noqa: E402  (the shared timing helpers; the script folder is on sys.path)
 import torch_cmtm as tc  # noqa: E402
 from torch_cmtm import backend  # noqa: E402
 
@@ -44,23 +45,11 @@ CLOCK = time.thread_time
 def paired(f, g, reps=7):
     """Best times of ``f`` and ``g`` measured alternately (f, g, f, g, ...): on a loaded machine both see
     the same load, so their ratio is steadier than that of two separate best-of runs."""
-    f(), g()
-    tf, tg = [], []
-    for _ in range(reps):
-        t = CLOCK(); f(); tf.append(CLOCK() - t)
-        t = CLOCK(); g(); tg.append(CLOCK() - t)
-    return min(tf), min(tg)
+    return tuple(common.best_alternately([f, g], reps, 1, clock=CLOCK))
 
 
-def best(f, reps=5, warm=1):
-    for _ in range(warm):
-        f()
-    ts = []
-    for _ in range(reps):
-        t = CLOCK()
-        f()
-        ts.append(CLOCK() - t)
-    return min(ts)
+def best(f, reps=5):
+    return common.best_of(f, reps, 1, clock=CLOCK)
 
 
 def main():

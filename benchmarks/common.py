@@ -37,32 +37,26 @@ ROBOTS, erd_path, load_pair, random_state = oracles.ROBOTS, oracles.erd_path, or
 to_pin, v_perm = oracles.to_pin, oracles.v_perm
 
 
-def best_of(fn: Callable[[], object], repeat: int = 5, number: int = 1) -> float:
-    """Best (minimum) over ``repeat`` runs of the mean time of ``number`` calls of ``fn``, in seconds.
-    One untimed warm-up call first."""
-    fn()
-    best = float("inf")
-    for _ in range(repeat):
-        t = time.perf_counter()
-        for _ in range(number):
-            fn()
-        best = min(best, (time.perf_counter() - t) / number)
-    return best
+def best_of(fn: Callable[[], object], repeat: int = 5, number: int = 1, clock=time.perf_counter) -> float:
+    """Best (minimum) over ``repeat`` runs of the mean time of ``number`` calls of ``fn``, in seconds of
+    ``clock`` (wall time unless given, e.g. ``time.thread_time``). One untimed warm-up call first."""
+    return best_alternately([fn], repeat, number, clock)[0]
 
 
-def best_alternately(fns: Sequence[Callable[[], object]], repeat: int = 5, number: int = 1) -> List[float]:
+def best_alternately(fns: Sequence[Callable[[], object]], repeat: int = 5, number: int = 1,
+                     clock=time.perf_counter) -> List[float]:
     """:func:`best_of` for several callables measured in turn (f, g, f, g, ...), so that a change of the
     machine's load hits each alike: the best (minimum) over ``repeat`` rounds of the mean time of
-    ``number`` calls of each, in seconds. One untimed warm-up call of each first."""
+    ``number`` calls of each, in seconds of ``clock``. One untimed warm-up call of each first."""
     for fn in fns:
         fn()
     best = [float("inf")] * len(fns)
     for _ in range(repeat):
         for k, fn in enumerate(fns):
-            t = time.perf_counter()
+            t = clock()
             for _ in range(number):
                 fn()
-            best[k] = min(best[k], (time.perf_counter() - t) / number)
+            best[k] = min(best[k], (clock() - t) / number)
     return best
 
 

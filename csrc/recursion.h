@@ -4,7 +4,8 @@
 //
 // Every step is a template on the lane type V (lanes.h): V = T runs one sample (the reference path), V a
 // pack runs W samples at once; the model (FlatModel<S>) stays scalar. Joint-type dispatch lives here, one
-// switch per helper (joint_transform, K_times, KT_times): a new joint type adds one case to each.
+// switch per helper (joint_transform, K_times, KT_times, coordinate_map): a new joint type adds one case
+// to each.
 #pragma once
 
 #include "flat_model.h"
@@ -209,6 +210,27 @@ inline void K_times(const FlatModel<S>& m, int64_t b, const X* x, O* o) {
   }
 }
 
+// o (n_b) = K_b^T h: the joint torque of Eq. (36)
+template <typename S, typename X, typename O>
+inline void KT_times(const FlatModel<S>& m, int64_t b, const X* h, O* o) {
+  const S* ax = m.axis(b);
+  switch (m.jtype[b]) {
+    case REVOLUTE: o[0] = sm::dot3(h + 3, ax); break;
+    case PRISMATIC: o[0] = sm::dot3(h, ax); break;
+    case SPHERICAL: sm::copy3(h + 3, o); break;
+    case FREE: sm::copy6(h, o); break;
+    case PLANAR: {
+      S u1[3], u2[3];
+      planar_basis(ax, u1, u2);
+      o[0] = sm::dot3(h, u1);
+      o[1] = sm::dot3(h, u2);
+      o[2] = sm::dot3(h + 3, ax);
+      break;
+    }
+    default: break;
+  }
+}
+
 // The cotangent g (nv) of the local tangent dq -> the cotangent of the coordinates q, in place
 // (autograd.tangent_to_coordinate_grad; nq = nv, rotation vectors). Spherical r: g_r = Jr(r)^T g =
 // g + b r x g + c r x (r x g); free [p, r]: g_p = exp(r) g_lin = g + a r x g + b r x (r x g), g_r as
@@ -242,27 +264,6 @@ inline void coordinate_map(const FlatModel<S>& m, const V* q, V* g) {
       g[s] = co * g0 - sn * g1;
       g[s + 1] = sn * g0 + co * g1;
     }
-  }
-}
-
-// o (n_b) = K_b^T h: the joint torque of Eq. (36)
-template <typename S, typename X, typename O>
-inline void KT_times(const FlatModel<S>& m, int64_t b, const X* h, O* o) {
-  const S* ax = m.axis(b);
-  switch (m.jtype[b]) {
-    case REVOLUTE: o[0] = sm::dot3(h + 3, ax); break;
-    case PRISMATIC: o[0] = sm::dot3(h, ax); break;
-    case SPHERICAL: sm::copy3(h + 3, o); break;
-    case FREE: sm::copy6(h, o); break;
-    case PLANAR: {
-      S u1[3], u2[3];
-      planar_basis(ax, u1, u2);
-      o[0] = sm::dot3(h, u1);
-      o[1] = sm::dot3(h, u2);
-      o[2] = sm::dot3(h + 3, ax);
-      break;
-    }
-    default: break;
   }
 }
 

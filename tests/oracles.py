@@ -199,8 +199,11 @@ def rel_err(ours, ref) -> float:
 
 def compare_with_pinocchio(model: "tc.Model", pm, n: int, seed: int):
     """Max relative errors of ours against Pinocchio on ``n`` random states (``random_state``): joint
-    torques (``rnea``) and, for every link, the world pose and the LOCAL velocity and acceleration
-    (``forwardKinematics`` + ``getFrameVelocity/Acceleration``). Returns {quantity: error}."""
+    torques (``rnea``); the gradients of ``(tau * w).sum()`` for a random ``w`` (the analytic backward of
+    ``inverse_dynamics``) against ``w^T`` times ``computeRNEADerivatives``' Jacobians (the q-gradient mapped
+    from Pinocchio's tangent to our coordinates by the torch reference map); and, for every link, the world
+    pose and the LOCAL velocity and acceleration (``forwardKinematics`` + ``getFrameVelocity/Acceleration``).
+    Returns {quantity: error}."""
     import pinocchio as pin
 
     q, qd, qdd = random_state(model, n, seed=seed)
@@ -226,6 +229,26 @@ def compare_with_pinocchio(model: "tc.Model", pm, n: int, seed: int):
             ref["dv"][i, li], ref["dw"][i, li] = A.linear, A.angular
     errs = {"tau": rel_err(tau, ref_tau)}
     errs.update({k: rel_err(getattr(fk, k).numpy(), ref[k]) for k in ref})
+    if model.nv:
+        w = np.random.default_rng(seed).normal(size=(n, model.nv))
+        xs = [T(x).requires_grad_() for x in (q, qd, qdd)]
+        grads = torch.autograd.grad((tc.inverse_dynamics(model, *xs) * T(w)).sum(), xs)
+        ref_g = np.zeros((3, n, model.nv))
+        for i in range(n):
+            qp, vp, ap = to_pin(model, pm, q[i], qd[i], qdd[i])
+            J = pin.computeRNEADerivatives(pm, pd, qp, vp, ap)  # (dtau_dq, dtau_dv, M), Pinocchio's order
+            for k, Jk in enumerate(J):
+                Jk = np.array(Jk)
+                if k == 2:
+                    Jk = np.triu(Jk) + np.triu(Jk, 1).T  # Pinocchio fills M's upper triangle
+                ref_g[k, i] = w[i] @ Jk[np.ix_(P, P)]
+        with tc.use_backend("torch"):
+            ref_g[0] = tc.autograd.tangent_to_coordinate_grad(model, T(q), T(ref_g[0])).numpy()
+        # relative to the largest gradient entry: a gradient that vanishes (the qd-gradient of a robot of
+        # axisymmetric rotors is 1e-20) is compared at the scale of the others, not of its own round-off
+        scale = float(np.abs(ref_g).max())
+        errs.update({f"grad {k}": rel_error(g.detach(), r, floor=scale)
+                     for k, g, r in zip(("q", "qd", "qdd"), grads, ref_g)})
     return errs
 
 
@@ -249,3 +272,20 @@ def every_joint_model(dtype=torch.float64):
     b.add_joint("s6", "spherical", "l5", "l6", xyz=(0, 0.2, 0))
     b.add_joint("pl7", "planar", "l6", "l7", xyz=(0.1, 0.1, 0), axis=(0.3, -0.2, 1.0), rot=rot)
     return b.build(floating_base=True, dtype=dtype)
+
+
+def mj_inverse(mj, sm, q, qd, qdd, gravity=None):
+    """MuJoCo's ``mj_inverse`` of our states (through the loader's state map ``sm``), converted back to our
+    tau (a tensor); ``gravity`` (3,) overrides the model's option first."""
+    import mujoco
+
+    if gravity is not None:
+        mj.opt.gravity[:] = gravity
+    d = mujoco.MjData(mj)
+    qpos, qvel, qacc = (x.numpy() for x in sm.mujoco_state(q, qd, qdd))
+    out = np.zeros((q.shape[0], mj.nv))
+    for i in range(q.shape[0]):
+        d.qpos[:], d.qvel[:], d.qacc[:] = qpos[i], qvel[i], qacc[i]
+        mujoco.mj_inverse(mj, d)
+        out[i] = d.qfrc_inverse
+    return sm.tau(qpos, out)

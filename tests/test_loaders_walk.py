@@ -53,8 +53,9 @@ def _pin_quietly(path, *args):
 
 
 def test_walk_example_robot_data_urdfs():
-    """Every URDF that Pinocchio loads: loads here, same nv, same torques, poses, LOCAL velocities and
-    accelerations (fixed and floating base)."""
+    """Every URDF that Pinocchio loads: loads here, same nv, same torques, torque gradients (the analytic
+    backward against computeRNEADerivatives), poses, LOCAL velocities and accelerations (fixed and floating
+    base)."""
     root, files = _erd_urdfs()
     tried, matched, failures = 0, 0, []
     for k, path in enumerate(files):
@@ -109,19 +110,9 @@ def _rigid_body_only(mj):
     return mj
 
 
-def _mj_inverse(mj, sm, q, qd, qdd):
-    d = mujoco.MjData(mj)
-    qpos, qvel, qacc = (x.numpy() for x in sm.mujoco_state(q, qd, qdd))
-    out = np.zeros((q.shape[0], mj.nv))
-    for i in range(q.shape[0]):
-        d.qpos[:], d.qvel[:], d.qacc[:] = qpos[i], qvel[i], qacc[i]
-        mujoco.mj_inverse(mj, d)
-        out[i] = d.qfrc_inverse
-    return sm.tau(qpos, out).numpy()
-
-
 def test_walk_gymnasium_mjcfs(tmp_path, monkeypatch):
-    """Every MJCF shipped with gymnasium that MuJoCo compiles: torques equal mj_inverse's."""
+    """Every MJCF shipped with gymnasium that MuJoCo compiles: torques equal mj_inverse's, and the analytic
+    gradients of the torques those of autograd through the torch reference."""
     monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
     files = _gym_mjcfs()
     tried, matched, failures = 0, 0, []
@@ -144,11 +135,20 @@ def test_walk_gymnasium_mjcfs(tmp_path, monkeypatch):
         q = torch.randn(3, model.nq, generator=g, dtype=torch.float64)
         qd = torch.randn(3, model.nv, generator=g, dtype=torch.float64)
         qdd = torch.randn(3, model.nv, generator=g, dtype=torch.float64)
-        err = O.rel_err(tc.inverse_dynamics(model, q, qd, qdd).numpy(), _mj_inverse(mj, sm, q, qd, qdd))
-        if err <= RTOL:
+        err = O.rel_err(tc.inverse_dynamics(model, q, qd, qdd).numpy(), O.mj_inverse(mj, sm, q, qd, qdd).numpy())
+        # the analytic backward (C++ kernels) against autograd through the torch recursion (MuJoCo has no
+        # analytic inverse-dynamics derivatives), relative to the largest gradient entry
+        w = torch.randn(3, model.nv, generator=g, dtype=torch.float64)
+        grads = []
+        for mode, backend in (("analytic", "auto"), ("autograd", "torch")):
+            with tc.use_backend(backend), tc.gradient_mode(mode):
+                xs = [x.clone().requires_grad_() for x in (q, qd, qdd)]
+                grads.append(torch.cat(torch.autograd.grad((tc.inverse_dynamics(model, *xs) * w).sum(), xs), -1))
+        gerr = O.rel_error(grads[0], grads[1])
+        if err <= RTOL and gerr <= RTOL:
             matched += 1
         else:
-            failures.append(f"{os.path.basename(path)}: tau {err:.2e}")
+            failures.append(f"{os.path.basename(path)}: tau {err:.2e}, gradients {gerr:.2e}")
     print(f"gymnasium MJCF walk: {len(files)} files, {tried} compiled by MuJoCo, {matched} matched")
     assert tried >= 10
     assert not failures, "\n".join(failures)

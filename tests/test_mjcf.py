@@ -19,7 +19,7 @@ from torch_cmtm.loaders.mjcf import MujocoStateMap, load_mjcf
 from torch_cmtm.model import ModelError
 
 from mjcf_gen import random_mjcf_tree
-from oracles import assert_rel
+from oracles import assert_rel, mj_inverse
 
 torch.set_num_threads(1)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -62,20 +62,6 @@ def _states(model, n, seed):
     return q, qd, qdd
 
 
-def _mj_inverse(mj, sm, q, qd, qdd, gravity=None):
-    """MuJoCo's inverse dynamics of our states, converted back to our tau."""
-    if gravity is not None:
-        mj.opt.gravity[:] = gravity
-    d = mujoco.MjData(mj)
-    qpos, qvel, qacc = (x.numpy() for x in sm.mujoco_state(q, qd, qdd))
-    out = np.zeros((q.shape[0], mj.nv))
-    for i in range(q.shape[0]):
-        d.qpos[:], d.qvel[:], d.qacc[:] = qpos[i], qvel[i], qacc[i]
-        mujoco.mj_inverse(mj, d)
-        out[i] = d.qfrc_inverse
-    return sm.tau(qpos, out)
-
-
 def _body_name(mj, i):
     return "world" if i == 0 else (mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}")
 
@@ -116,10 +102,10 @@ def test_inverse_dynamics_random_trees(seed, n, floating, jt):
     assert np.allclose(model.gravity.numpy(), mj.opt.gravity)
     sm = MujocoStateMap(model, mj)
     q, qd, qdd = _states(model, N_STATES, seed)
-    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), _mj_inverse(mj, sm, q, qd, qdd), "random tree tau vs mj_inverse")
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), mj_inverse(mj, sm, q, qd, qdd), "random tree tau vs mj_inverse")
     # another gravity, passed per call to us and set in MuJoCo
     g = torch.tensor([1.0, -2.0, 3.0], dtype=torch.float64)
-    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), _mj_inverse(mj, sm, q, qd, qdd, g.numpy()),
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), mj_inverse(mj, sm, q, qd, qdd, g.numpy()),
                "random tree tau vs mj_inverse")
 
 
@@ -212,7 +198,7 @@ def test_state_map_round_trip_and_float32(gen):
     # float32 model and inputs against MuJoCo (float64)
     m32 = load_mjcf(xml, dtype=torch.float32)
     assert m32.dtype == torch.float32
-    ref = _mj_inverse(mj, sm, q, qd, qdd)
+    ref = mj_inverse(mj, sm, q, qd, qdd)
     tau32 = tc.inverse_dynamics(m32, q.float(), qd.float(), qdd.float())
     assert tau32.dtype == torch.float32
     assert float((tau32.double() - ref).abs().max()) < 1e-4 * max(1.0, float(ref.abs().max()))
@@ -248,9 +234,9 @@ def test_spherical_arm_vs_mujoco():
     model, mj = load_mjcf(ARM), _mj(ARM)
     sm = MujocoStateMap(model, mj)
     q, qd, qdd = _states(model, 50, 3)
-    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), _mj_inverse(mj, sm, q, qd, qdd), "arm tau vs mj_inverse")
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd), mj_inverse(mj, sm, q, qd, qdd), "arm tau vs mj_inverse")
     g = torch.tensor([0.0, 0.0, -9.81], dtype=torch.float64)
-    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), _mj_inverse(mj, sm, q, qd, qdd, g.numpy()),
+    _check_tau(tc.inverse_dynamics(model, q, qd, qdd, gravity=g), mj_inverse(mj, sm, q, qd, qdd, g.numpy()),
                "arm tau vs mj_inverse")
 
 
