@@ -289,3 +289,21 @@ def mj_inverse(mj, sm, q, qd, qdd, gravity=None):
         mujoco.mj_inverse(mj, d)
         out[i] = d.qfrc_inverse
     return sm.tau(qpos, out)
+
+
+def scaled_gradcheck(fn, inputs, eps: float = 1e-6, atol: float = 1e-8, rtol: float = 1e-6, **kw) -> bool:
+    """``torch.autograd.gradcheck`` of ``fn``'s outputs divided by their largest magnitude at ``inputs``
+    (at least 1), so that ``atol`` is relative to each output's scale. Central differences carry about
+    ``2^-52 max|y| / eps`` of rounding: for forces of 50 N or accelerations of 4000 rad/s^2 that is
+    1e-8 to 4e-7, as large as an absolute tolerance of that size, and whether such a check passed came down
+    to the last bits of the kernels' arithmetic (which differ between the extension's SIMD builds). After
+    the scaling the rounding is ~2e-10 of the scale whatever the output's units."""
+    with torch.no_grad():
+        y = fn(*inputs)
+    single = isinstance(y, torch.Tensor)
+    scales = [float(t.abs().max().clamp(min=1.0)) for t in ((y,) if single else y)]
+
+    def scaled(*args):
+        out = fn(*args)
+        return out / scales[0] if single else tuple(o / s for o, s in zip(out, scales))
+    return torch.autograd.gradcheck(scaled, inputs, eps=eps, atol=atol, rtol=rtol, **kw)

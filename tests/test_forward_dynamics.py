@@ -288,7 +288,7 @@ def test_forward_dynamics_jacobians_coordinates():
 
 # ---------------------------------------------------------------------------------------------- gradients
 def _gradcheck(fn, inputs):
-    return torch.autograd.gradcheck(fn, [x.clone().requires_grad_() for x in inputs], atol=1e-6, rtol=1e-5)
+    return O.scaled_gradcheck(fn, [x.clone().requires_grad_() for x in inputs])
 
 
 @pytest.mark.parametrize("which", ["spherical", "panda"])

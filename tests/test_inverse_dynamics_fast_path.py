@@ -13,7 +13,7 @@ from torch.func import grad
 import torch_cmtm as tc
 from torch_cmtm import _cpp
 
-from oracles import every_joint_model, load_pair
+from oracles import every_joint_model, load_pair, scaled_gradcheck
 
 pytestmark = pytest.mark.skipif(not _cpp.available(), reason="needs the C++ extension")
 
@@ -77,7 +77,7 @@ def test_fast_path_gradcheck():
     for name in ("mixed", "panda"):
         m = _model(name)
         xs = _inputs(m, (2,), torch.float64, seed=3)
-        assert torch.autograd.gradcheck(lambda *a: tc.inverse_dynamics(m, *a), xs, eps=1e-6, atol=1e-7, rtol=1e-6)
+        assert scaled_gradcheck(lambda *a: tc.inverse_dynamics(m, *a), xs)
 
 
 def test_fast_path_partial_grads_and_expanded_cotangent():

@@ -129,8 +129,11 @@ def short_run(tmp_path_factory):
     env = dict(os.environ)
     root = os.path.dirname(EXAMPLES)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    args = ["--train", "64", "--heldout", "16", "--pretrain-epochs", "40", "--epochs", "100", "--batch", "16",
-            "--samples", "101", "--eval-samples", "201", "--dyn-weight", "1e-4", "10", "--out", str(out)]
+    # big enough that the outcome below holds with a margin on every seed tried (0-7), not only on seed 0:
+    # a shorter run (64 tasks, 100 epochs) left a held-out task 1.06-1.54x over its limit depending on
+    # the seed and on the host's rounding
+    args = ["--train", "256", "--heldout", "32", "--pretrain-epochs", "60", "--epochs", "120", "--batch", "32",
+            "--samples", "101", "--eval-samples", "201", "--dyn-weight", "1e-4", "100", "--out", str(out)]
     r = subprocess.run([sys.executable, os.path.join(EXAMPLES, "learn_from_demonstration.py")] + args, env=env,
                        capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -141,7 +144,7 @@ def test_short_run_output_and_outcome(short_run, model):
     z, stdout = short_run
     assert str(z["robot"]) == ps.PANDA_URDF and str(z["ee_link"]) == lfd.EE_LINK
     t = z["t"]
-    N, T = 16, 201
+    N, T = 32, 201
     assert t.shape == (T,) and np.allclose(t, np.linspace(0.0, 2.0, T))
     assert z["targets"].shape == (N, 3)
     assert z["obstacle_centers"].shape == (1, 3) and z["obstacle_radii"].shape == (1,)
@@ -163,16 +166,16 @@ def test_short_run_output_and_outcome(short_run, model):
         worst[name] = (np.abs(tau) / lim).max((1, 2))
     # the demonstrations are too fast on part of the workspace; imitation inherits it; the dynamics term
     # removes most of it
-    assert (worst["demo"] > 1.02).mean() >= 0.2
-    assert (worst["imitation"] > 1.02).mean() >= 0.2
+    assert (worst["demo"] > 1.02).mean() >= 0.15
+    assert (worst["imitation"] > 1.02).mean() >= 0.15
     assert (worst["dynamics"] > 1.02).mean() <= 0.5 * (worst["imitation"] > 1.02).mean()
     assert worst["dynamics"].max() < min(1.1, worst["imitation"].max())
     # the velocities drop to about the limits, and the dynamics policy still goes to its targets (this short
-    # run gets within a few cm; the full run's median is in the README)
+    # run's median is 1.3-2.5 cm over seeds 0-7; the full run's is in the README)
     vel = {k: (np.abs(z[f"qd_{k}"]) / model.velocity_limit.numpy()).max((1, 2)) for k in ("imitation", "dynamics")}
     assert vel["imitation"].max() > 2.0 and vel["dynamics"].max() < 1.2
     p = tc.forward_kinematics(model, torch.as_tensor(z["q_dynamics"][:, -1])).p[:, model.link(lfd.EE_LINK)].numpy()
-    assert np.median(np.linalg.norm(p - z["targets"], axis=-1)) < 0.08
+    assert np.median(np.linalg.norm(p - z["targets"], axis=-1)) < 0.04
     assert "held-out tasks" in stdout
 
 

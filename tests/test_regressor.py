@@ -149,7 +149,7 @@ def test_regressor_gradcheck(name, kind):
     q, qd, qdd = _states(m, 2, seed=17)
     fn = tc.joint_torque_regressor if kind == "torque" else tc.external_wrench_regressor
     x = [t.clone().requires_grad_() for t in (q, qd, qdd)]
-    assert torch.autograd.gradcheck(lambda a, b, c: fn(m, a, b, c), x, eps=1e-6, atol=1e-8, rtol=1e-6)
+    assert O.scaled_gradcheck(lambda a, b, c: fn(m, a, b, c), x)
 
 
 @pytest.mark.parametrize("name", ["talos", "tree2", "spherical_arm"])
@@ -288,12 +288,10 @@ def test_gradcheck_wrt_parameters(name):
     f_ext = 0.5 * torch.randn(q.shape[:-1] + (m.nb, 6), dtype=torch.float64, generator=torch.Generator().manual_seed(5))
     for key, f in fns.items():
         p = phi.clone().requires_grad_()
-        assert torch.autograd.gradcheck(lambda x: f(m.with_inertial_parameters(x), q), (p,), eps=1e-6, atol=1e-8,
-                                        rtol=1e-6), key
+        assert O.scaled_gradcheck(lambda x: f(m.with_inertial_parameters(x), q), (p,)), key
         p = phi.clone().requires_grad_()
         a = q.clone().requires_grad_()
-        assert torch.autograd.gradcheck(lambda x, y: f(m.with_inertial_parameters(x), y), (p, a), eps=1e-6,
-                                        atol=1e-8, rtol=1e-6), key + " (phi, q)"
+        assert O.scaled_gradcheck(lambda x, y: f(m.with_inertial_parameters(x), y), (p, a)), key + " (phi, q)"
 
 
 @pytest.mark.parametrize("name", ["tree2", "panda", "talos"])
