@@ -143,7 +143,8 @@ def _tangent_fd(sp, R0, p0, eps=1e-6):
 
 
 EXACT = [("sphere", "sphere"), ("sphere", "capsule"), ("sphere", "box"), ("sphere", "cylinder"), ("sphere", "mesh"),
-         ("sphere", "open_mesh"), ("capsule", "capsule"), ("capsule", "box"), ("box", "box"), ("box", "mesh"),
+         ("sphere", "open_mesh"), ("capsule", "capsule"), ("capsule", "box"), ("capsule", "mesh"),
+         ("capsule", "open_mesh"), ("box", "box"), ("box", "mesh"),
          ("box", "open_mesh"), ("mesh", "mesh"), ("mesh", "open_mesh"), ("capsule", "halfspace"),
          ("box", "halfspace"), ("cylinder", "halfspace"), ("mesh", "halfspace")]
 
@@ -166,8 +167,10 @@ def test_gradients_against_finite_differences(ka, kb, backend):
     # in contact: exact depths are the closed forms and fcl's EPA on boxes and convex hulls; EPA on spheres
     # and capsules is accurate to ~1e-6 only (its gradient direction to ~1e-3)
     exact_epa = {ka, kb} <= {"box", "mesh", "open_mesh"}
+    # (capsule-mesh: exact apart; in contact the depth is fcl's EPA on the capsule)
+    closed_form = backend == "auto" and (ka, kb) != ("sphere", "mesh") and not (ka == "capsule" and "mesh" in kb)
     pen = d < -1e-4
-    if pen.any() and (backend == "auto" and (ka, kb) != ("sphere", "mesh") or exact_epa):
+    if pen.any() and (closed_form or exact_epa):
         assert err[pen].max() < 1e-6
 
 
@@ -220,7 +223,7 @@ def test_costs_compose_with_kinematics_gradcheck():
     g = torch.Generator().manual_seed(7)
     q = (0.8 * torch.randn(2, 3, m.nq, generator=g, dtype=D)).requires_grad_(True)
     for term in (od, sc):
-        assert torch.autograd.gradcheck(lambda x: term.penalty(Context(m, x)), (q,), eps=1e-6, atol=1e-6)
+        assert torch.autograd.gradcheck(lambda x: term.penalty(Context(m, x)), (q,), eps=1e-6, atol=1e-8, rtol=1e-6)
     # float32 and batch shapes
     ctx32 = Context(m, q.detach().float())
     assert od.residual(ctx32).shape == (2, 3 * len(od.shapes) * len(obs)) and od.residual(ctx32).dtype == torch.float32

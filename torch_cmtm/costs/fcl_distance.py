@@ -24,6 +24,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from .geometry import Box, Capsule, Cylinder, Mesh, Obstacle, Sphere
+from .triangle import refine_segment_mesh, vertex_faces
 
 __all__ = ["fcl_signed_distance", "fcl_object", "fcl_pair_distance", "FCLPairSet"]
 
@@ -188,6 +189,9 @@ def fcl_signed_distance(c: torch.Tensor, radius, obstacles: Sequence[Obstacle]) 
 # Accuracy: fcl's distances are exact (to rounding) for mesh-mesh, mesh-box, box-box and every pair with a
 # sphere, and for two capsules; pairs with a cylinder (and capsule-box, which the closed form handles)
 # go through libccd's GJK: typically 1e-7, at worst ~1e-4 of the distance (measured against dense sampling).
+# So do mesh-capsule pairs (errors up to ~1e-5 m, now and then on a face that is not the nearest): their
+# distance and witness points are recomputed exactly from the capsule's axis and the faces around fcl's
+# (:func:`.triangle.refine_segment_mesh`).
 # When fcl reports contact it gives no depth; the depth then comes from fcl's signed distance (EPA) on
 # convex stand-ins of both shapes: boxes, capsules and spheres themselves, a cylinder as a 64-sided prism
 # (its EPA on true cylinders fails), a mesh as its convex hull (exact for convex meshes, deeper than the
@@ -311,6 +315,7 @@ class FCLPairSet:
         D, Nrm = np.empty((N, K)), np.zeros((N, K, 3))
         WA, WB = np.empty((N, K, 3)), np.empty((N, K, 3))
         used = sorted({s for pr in self.pairs for s in pr})
+        todo = []  # mesh-capsule pairs apart: (sample, pair, mesh, capsule, fcl's face), refined below
         for i in range(N):
             poses = {}
             for s in used:
@@ -319,14 +324,49 @@ class FCLPairSet:
                 poses[s] = (Rw, pw)
                 self._objs[s].setTransform(fcl.Transform(Rw, pw))
             for k, (a, b) in enumerate(self.pairs):
-                D[i, k], Nrm[i, k], WA[i, k], WB[i, k] = self._pair(a, b, poses, R[i], p[i])
+                D[i, k], Nrm[i, k], WA[i, k], WB[i, k], ref = self._pair(a, b, poses, R[i], p[i])
+                if ref is not None:
+                    todo.append((i, k) + ref)
+        if todo:
+            self._refine_mesh_capsule(np.array(todo, dtype=np.int64), R, p, D, Nrm, WA, WB)
         return D, Nrm, WA, WB
 
+    def _refine_mesh_capsule(self, todo, R, p, D, Nrm, WA, WB):
+        """Mesh-capsule pairs apart (rows ``(sample, pair, mesh, capsule, face)``): fcl's GJK leaves up to
+        ~1e-5 m in their distances and now and then reports a face that is not the nearest; the exact
+        distance and witness points from the capsule's axis and the faces around fcl's
+        (:func:`.triangle.refine_segment_mesh`), all samples of one pair of shapes at once."""
+        for m, c in {(int(r[2]), int(r[3])) for r in todo}:
+            rows = todo[(todo[:, 2] == m) & (todo[:, 3] == c)]
+            i, k = rows[:, 0], rows[:, 1]
+            M, C = self.shapes[m], self.shapes[c]
+            ring = M.__dict__.get("_vertex_faces")
+            if ring is None:
+                ring = M.__dict__["_vertex_faces"] = vertex_faces(M.faces)
+            R0, p0 = self._local[m]
+            Rm = R[i, m] @ R0
+            pm = np.einsum("nij,j->ni", R[i, m], p0) + p[i, m]
+            # the capsule's axis in the mesh's coordinates
+            e0, e1 = (np.einsum("nji,nj->ni", Rm, np.einsum("nij,j->ni", R[i, c], x) + p[i, c] - pm)
+                      for x in (C.p0, C.p1))
+            sa, tm, _ = refine_segment_mesh(e0, e1, M.vertices, M.faces, ring, rows[:, 4])
+            sa, tm = np.einsum("nij,nj->ni", Rm, sa) + pm, np.einsum("nij,nj->ni", Rm, tm) + pm
+            dist = np.linalg.norm(sa - tm, axis=1)
+            n = (sa - tm) / np.maximum(dist, 1e-300)[:, None]   # from the mesh towards the capsule
+            wc = sa - C.radius * n
+            first = np.array([self.pairs[j][0] == m for j in k])  # the mesh is shape a of the pair
+            D[i, k] = dist - C.radius
+            Nrm[i, k] = np.where(first[:, None], n, -n)
+            WA[i, k] = np.where(first[:, None], tm, wc)
+            WB[i, k] = np.where(first[:, None], wc, tm)
+
     def _pair(self, a, b, poses, R, p):
+        """``(d, n, wa, wb, ref)`` of one pair at one sample; ``ref = (mesh, capsule, fcl's face)`` for a
+        mesh and a capsule apart (refined afterwards, all samples at once), else None."""
         A, B = self.shapes[a], self.shapes[b]
         if B.kind == "mesh" and A.kind != "mesh":
-            d, n, wb, wa = self._pair(b, a, poses, R, p)
-            return d, -n, wa, wb
+            d, n, wb, wa, ref = self._pair(b, a, poses, R, p)
+            return d, -n, wa, wb, ref
         fcl = _fcl()
         if A.kind == "mesh" and B.kind == "sphere":
             c = R[b] @ B.center + p[b]
@@ -337,12 +377,13 @@ class FCLPairSet:
             pts = [Rm @ x + pm for x in res.nearest_points] + list(res.nearest_points)
             w = _pick(pts, c, d0, (0, 2, 1, 3))
             s = -1.0 if A.signed and A.inside(((c - pm) @ Rm)[None])[0] else 1.0
-            return s * d0 - B.radius, s * _unit(c - w), w, c
+            return s * d0 - B.radius, s * _unit(c - w), w, c, None
         res = fcl.DistanceResult()
         d = fcl.distance(self._objs[a], self._objs[b], self._req, res)
         if d > 0 and not self._contained(a, b, poses):
             wa, wb = np.array(res.nearest_points[0]), np.array(res.nearest_points[1])
-            return d, _unit(wb - wa), wa, wb
+            ref = (a, b, res.b1) if A.kind == "mesh" and B.kind == "capsule" and B.length > 0 else None
+            return d, _unit(wb - wa), wa, wb, ref
         # contact: the depth from the convex stand-ins
         pa, pb = self._proxy(a), self._proxy(b)
         pa.setTransform(fcl.Transform(*poses[a]))
@@ -353,8 +394,8 @@ class FCLPairSet:
         if not (np.isfinite(d) and abs(d) < 1e30):
             raise RuntimeError(f"fcl: no penetration depth between {A!r} and {B!r} (signed distance {d})")
         if d > 0:  # touching within fcl's tolerance: the stand-ins are apart
-            return d, _unit(wb - wa), wa, wb
-        return d, _unit(wa - wb), wa, wb
+            return d, _unit(wb - wa), wa, wb, None
+        return d, _unit(wa - wb), wa, wb, None
 
     def _contained(self, a, b, poses) -> bool:
         """Whether one shape lies inside a watertight mesh without touching its surface."""
