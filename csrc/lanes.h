@@ -17,6 +17,9 @@
 
 #include <atomic>
 #include <cmath>
+#if defined(__AVX2__) || defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 #include <cstdint>
 #include <type_traits>
 #include <vector>
@@ -137,9 +140,10 @@ namespace detail {
 #if defined(__GNUC__) && !defined(__clang__)
 constexpr bool kShuffle = true;
 // Transposes the W x W block r[0..W) in place (row i, lane c -> row c, lane i): log2 W stages, each swapping
-// the off-diagonal d-blocks of every 2d x 2d block (two shuffles per pair of rows).
+// the off-diagonal d-blocks of every 2d x 2d block (two shuffles per pair of rows). The generic form; the
+// AVX-512 and AVX2 packs use transpose_x86 below.
 template <typename V>
-inline void transpose(V* r) {
+inline void transpose_butterfly(V* r) {
   using I = IntPack<scalar_t<V>>;
   constexpr int W = lanes_of<V>();
   for (int d = 1; d < W; d <<= 1) {
@@ -155,6 +159,110 @@ inline void transpose(V* r) {
         r[i + d] = __builtin_shuffle(x, y, hi);
       }
   }
+}
+
+// The same transpose from in-lane unpacks followed by 128-bit block shuffles, the instructions x86 executes
+// fastest: the butterfly's two-source permutes of arbitrary lanes took 7x as long (16 x 16 floats, Zen 4),
+// and the transposes of the full Jacobians' stores had become as costly as computing them. (AVX-512: the
+// masked forms with every lane selected are the same instructions; the unmasked intrinsics start from
+// _mm512_undefined_*, which GCC 12 reports as maybe-uninitialized.)
+template <typename V>
+constexpr bool has_x86_transpose() {
+#if defined(__AVX512F__)
+  if (sizeof(V) == 64) return true;
+#endif
+#if defined(__AVX2__)
+  if (sizeof(V) == 32) return true;
+#endif
+  return false;
+}
+
+template <typename V>
+inline void transpose_x86(V* v) {
+#if defined(__AVX512F__)
+  if constexpr (sizeof(V) == 64 && std::is_same_v<scalar_t<V>, float>) {
+    __m512 r[16], t[16];
+    for (int i = 0; i < 16; ++i) r[i] = (__m512)v[i];
+    for (int i = 0; i < 16; i += 2) {
+      t[i] = _mm512_mask_unpacklo_ps(r[i], 0xffff, r[i], r[i + 1]);
+      t[i + 1] = _mm512_mask_unpackhi_ps(r[i], 0xffff, r[i], r[i + 1]);
+    }
+    for (int i = 0; i < 16; i += 4) {
+      r[i] = (__m512)_mm512_mask_unpacklo_pd((__m512d)t[i], 0xff, (__m512d)t[i], (__m512d)t[i + 2]);
+      r[i + 1] = (__m512)_mm512_mask_unpackhi_pd((__m512d)t[i], 0xff, (__m512d)t[i], (__m512d)t[i + 2]);
+      r[i + 2] = (__m512)_mm512_mask_unpacklo_pd((__m512d)t[i + 1], 0xff, (__m512d)t[i + 1], (__m512d)t[i + 3]);
+      r[i + 3] = (__m512)_mm512_mask_unpackhi_pd((__m512d)t[i + 1], 0xff, (__m512d)t[i + 1], (__m512d)t[i + 3]);
+    }
+    for (int h = 0; h < 16; h += 8)
+      for (int i = 0; i < 4; ++i) {
+        t[h + i] = _mm512_mask_shuffle_f32x4(r[h + i], 0xffff, r[h + i], r[h + i + 4], 0x88);
+        t[h + i + 4] = _mm512_mask_shuffle_f32x4(r[h + i], 0xffff, r[h + i], r[h + i + 4], 0xdd);
+      }
+    for (int i = 0; i < 8; ++i) {
+      v[i] = (V)_mm512_mask_shuffle_f32x4(t[i], 0xffff, t[i], t[i + 8], 0x88);
+      v[i + 8] = (V)_mm512_mask_shuffle_f32x4(t[i], 0xffff, t[i], t[i + 8], 0xdd);
+    }
+    return;
+  }
+  if constexpr (sizeof(V) == 64 && std::is_same_v<scalar_t<V>, double>) {
+    __m512d r[8], t[8];
+    for (int i = 0; i < 8; ++i) r[i] = (__m512d)v[i];
+    for (int i = 0; i < 8; i += 2) {
+      t[i] = _mm512_mask_unpacklo_pd(r[i], 0xff, r[i], r[i + 1]);
+      t[i + 1] = _mm512_mask_unpackhi_pd(r[i], 0xff, r[i], r[i + 1]);
+    }
+    for (int h = 0; h < 8; h += 4)
+      for (int i = 0; i < 2; ++i) {
+        r[h + i] = _mm512_mask_shuffle_f64x2(t[h + i], 0xff, t[h + i], t[h + i + 2], 0x88);
+        r[h + i + 2] = _mm512_mask_shuffle_f64x2(t[h + i], 0xff, t[h + i], t[h + i + 2], 0xdd);
+      }
+    for (int i = 0; i < 4; ++i) {
+      v[i] = (V)_mm512_mask_shuffle_f64x2(r[i], 0xff, r[i], r[i + 4], 0x88);
+      v[i + 4] = (V)_mm512_mask_shuffle_f64x2(r[i], 0xff, r[i], r[i + 4], 0xdd);
+    }
+    return;
+  }
+#endif
+#if defined(__AVX2__)
+  if constexpr (sizeof(V) == 32 && std::is_same_v<scalar_t<V>, float>) {
+    __m256 r[8], t[8];
+    for (int i = 0; i < 8; ++i) r[i] = (__m256)v[i];
+    for (int i = 0; i < 8; i += 2) {
+      t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+      t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+    }
+    for (int i = 0; i < 8; i += 4) {
+      r[i] = _mm256_shuffle_ps(t[i], t[i + 2], 0x44);
+      r[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], 0xee);
+      r[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0x44);
+      r[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0xee);
+    }
+    for (int i = 0; i < 4; ++i) {
+      v[i] = (V)_mm256_permute2f128_ps(r[i], r[i + 4], 0x20);
+      v[i + 4] = (V)_mm256_permute2f128_ps(r[i], r[i + 4], 0x31);
+    }
+    return;
+  }
+  if constexpr (sizeof(V) == 32 && std::is_same_v<scalar_t<V>, double>) {
+    __m256d r[4], t[4];
+    for (int i = 0; i < 4; ++i) r[i] = (__m256d)v[i];
+    t[0] = _mm256_unpacklo_pd(r[0], r[1]);
+    t[1] = _mm256_unpackhi_pd(r[0], r[1]);
+    t[2] = _mm256_unpacklo_pd(r[2], r[3]);
+    t[3] = _mm256_unpackhi_pd(r[2], r[3]);
+    v[0] = (V)_mm256_permute2f128_pd(t[0], t[2], 0x20);
+    v[1] = (V)_mm256_permute2f128_pd(t[1], t[3], 0x20);
+    v[2] = (V)_mm256_permute2f128_pd(t[0], t[2], 0x31);
+    v[3] = (V)_mm256_permute2f128_pd(t[1], t[3], 0x31);
+    return;
+  }
+#endif
+  (void)v;
+}
+
+template <typename V>
+inline void transpose(V* r) {
+  if constexpr (has_x86_transpose<V>()) transpose_x86(r); else transpose_butterfly(r);
 }
 #else
 constexpr bool kShuffle = false;
