@@ -162,7 +162,7 @@ inline void transpose_butterfly(V* r) {
 }
 
 // The same transpose from in-lane unpacks followed by 128-bit block shuffles, the instructions x86 executes
-// fastest: the butterfly's two-source permutes of arbitrary lanes took 7x as long (16 x 16 floats, Zen 4),
+// fastest: the butterfly's two-source permutes of arbitrary lanes took 7x as long (16 x 16 floats, on an AMD EPYC),
 // and the transposes of the full Jacobians' stores had become as costly as computing them. (AVX-512: the
 // masked forms with every lane selected are the same instructions; the unmasked intrinsics start from
 // _mm512_undefined_*, which GCC 12 reports as maybe-uninitialized.)
