@@ -178,7 +178,7 @@ constexpr bool has_x86_transpose() {
 }
 
 template <typename V>
-inline void transpose_x86(V* v) {
+__attribute__((always_inline)) inline void transpose_x86(V* v) {
 #if defined(__AVX512F__)
   if constexpr (sizeof(V) == 64 && std::is_same_v<scalar_t<V>, float>) {
     __m512 r[16], t[16];
@@ -261,7 +261,7 @@ inline void transpose_x86(V* v) {
 }
 
 template <typename V>
-inline void transpose(V* r) {
+__attribute__((always_inline)) inline void transpose(V* r) {
   if constexpr (has_x86_transpose<V>()) transpose_x86(r); else transpose_butterfly(r);
 }
 #else
