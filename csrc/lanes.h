@@ -163,9 +163,7 @@ inline void transpose_butterfly(V* r) {
 
 // The same transpose from in-lane unpacks followed by 128-bit block shuffles, the instructions x86 executes
 // fastest: the butterfly's two-source permutes of arbitrary lanes took 7x as long (16 x 16 floats, on an AMD EPYC),
-// and the transposes of the full Jacobians' stores had become as costly as computing them. (AVX-512: the
-// masked forms with every lane selected are the same instructions; the unmasked intrinsics start from
-// _mm512_undefined_*, which GCC 12 reports as maybe-uninitialized.)
+// and the transposes of the full Jacobians' stores had become as costly as computing them.
 template <typename V>
 constexpr bool has_x86_transpose() {
 #if defined(__AVX512F__)
@@ -177,49 +175,58 @@ constexpr bool has_x86_transpose() {
   return false;
 }
 
+#if defined(__AVX512F__)
+// AVX-512 pieces (the masked forms with every lane selected are the same instructions; the unmasked
+// intrinsics start from _mm512_undefined_*, which GCC 12 reports as maybe-uninitialized).
+inline __m512d unpack_lo(__m512d a, __m512d b) { return _mm512_mask_unpacklo_pd(a, 0xff, a, b); }
+inline __m512d unpack_hi(__m512d a, __m512d b) { return _mm512_mask_unpackhi_pd(a, 0xff, a, b); }
+// 128-bit blocks (0, 2) of a then of b (imm 0x88), or (1, 3) (imm 0xdd)
+template <int imm> inline __m512 blocks(__m512 a, __m512 b) { return _mm512_mask_shuffle_f32x4(a, 0xffff, a, b, imm); }
+template <int imm> inline __m512d blocks(__m512d a, __m512d b) { return _mm512_mask_shuffle_f64x2(a, 0xff, a, b, imm); }
+
+// The last two stages of a W x W transpose whose 4 x 4 grid of 128-bit blocks is already transposed within
+// each block: the blocks exchanged between rows, from r into v.
+template <int W, typename R, typename V>
+__attribute__((always_inline)) inline void transpose_blocks(R* r, V* v) {
+  R t[W];
+  for (int h = 0; h < W; h += W / 2)
+    for (int i = 0; i < W / 4; ++i) {
+      t[h + i] = blocks<0x88>(r[h + i], r[h + i + W / 4]);
+      t[h + i + W / 4] = blocks<0xdd>(r[h + i], r[h + i + W / 4]);
+    }
+  for (int i = 0; i < W / 2; ++i) {
+    v[i] = (V)blocks<0x88>(t[i], t[i + W / 2]);
+    v[i + W / 2] = (V)blocks<0xdd>(t[i], t[i + W / 2]);
+  }
+}
+#endif
+
 template <typename V>
 __attribute__((always_inline)) inline void transpose_x86(V* v) {
 #if defined(__AVX512F__)
   if constexpr (sizeof(V) == 64 && std::is_same_v<scalar_t<V>, float>) {
-    __m512 r[16], t[16];
-    for (int i = 0; i < 16; ++i) r[i] = (__m512)v[i];
-    for (int i = 0; i < 16; i += 2) {
-      t[i] = _mm512_mask_unpacklo_ps(r[i], 0xffff, r[i], r[i + 1]);
-      t[i + 1] = _mm512_mask_unpackhi_ps(r[i], 0xffff, r[i], r[i + 1]);
+    __m512 r[16];
+    __m512d t[16];
+    for (int i = 0; i < 16; i += 2) {  // pairs of floats, then pairs of pairs, within 128-bit lanes
+      t[i] = (__m512d)_mm512_mask_unpacklo_ps((__m512)v[i], 0xffff, (__m512)v[i], (__m512)v[i + 1]);
+      t[i + 1] = (__m512d)_mm512_mask_unpackhi_ps((__m512)v[i], 0xffff, (__m512)v[i], (__m512)v[i + 1]);
     }
     for (int i = 0; i < 16; i += 4) {
-      r[i] = (__m512)_mm512_mask_unpacklo_pd((__m512d)t[i], 0xff, (__m512d)t[i], (__m512d)t[i + 2]);
-      r[i + 1] = (__m512)_mm512_mask_unpackhi_pd((__m512d)t[i], 0xff, (__m512d)t[i], (__m512d)t[i + 2]);
-      r[i + 2] = (__m512)_mm512_mask_unpacklo_pd((__m512d)t[i + 1], 0xff, (__m512d)t[i + 1], (__m512d)t[i + 3]);
-      r[i + 3] = (__m512)_mm512_mask_unpackhi_pd((__m512d)t[i + 1], 0xff, (__m512d)t[i + 1], (__m512d)t[i + 3]);
+      r[i] = (__m512)unpack_lo(t[i], t[i + 2]);
+      r[i + 1] = (__m512)unpack_hi(t[i], t[i + 2]);
+      r[i + 2] = (__m512)unpack_lo(t[i + 1], t[i + 3]);
+      r[i + 3] = (__m512)unpack_hi(t[i + 1], t[i + 3]);
     }
-    for (int h = 0; h < 16; h += 8)
-      for (int i = 0; i < 4; ++i) {
-        t[h + i] = _mm512_mask_shuffle_f32x4(r[h + i], 0xffff, r[h + i], r[h + i + 4], 0x88);
-        t[h + i + 4] = _mm512_mask_shuffle_f32x4(r[h + i], 0xffff, r[h + i], r[h + i + 4], 0xdd);
-      }
-    for (int i = 0; i < 8; ++i) {
-      v[i] = (V)_mm512_mask_shuffle_f32x4(t[i], 0xffff, t[i], t[i + 8], 0x88);
-      v[i + 8] = (V)_mm512_mask_shuffle_f32x4(t[i], 0xffff, t[i], t[i + 8], 0xdd);
-    }
+    transpose_blocks<16>(r, v);
     return;
   }
   if constexpr (sizeof(V) == 64 && std::is_same_v<scalar_t<V>, double>) {
-    __m512d r[8], t[8];
-    for (int i = 0; i < 8; ++i) r[i] = (__m512d)v[i];
-    for (int i = 0; i < 8; i += 2) {
-      t[i] = _mm512_mask_unpacklo_pd(r[i], 0xff, r[i], r[i + 1]);
-      t[i + 1] = _mm512_mask_unpackhi_pd(r[i], 0xff, r[i], r[i + 1]);
+    __m512d r[8];
+    for (int i = 0; i < 8; i += 2) {  // pairs of doubles within 128-bit lanes
+      r[i] = unpack_lo((__m512d)v[i], (__m512d)v[i + 1]);
+      r[i + 1] = unpack_hi((__m512d)v[i], (__m512d)v[i + 1]);
     }
-    for (int h = 0; h < 8; h += 4)
-      for (int i = 0; i < 2; ++i) {
-        r[h + i] = _mm512_mask_shuffle_f64x2(t[h + i], 0xff, t[h + i], t[h + i + 2], 0x88);
-        r[h + i + 2] = _mm512_mask_shuffle_f64x2(t[h + i], 0xff, t[h + i], t[h + i + 2], 0xdd);
-      }
-    for (int i = 0; i < 4; ++i) {
-      v[i] = (V)_mm512_mask_shuffle_f64x2(r[i], 0xff, r[i], r[i + 4], 0x88);
-      v[i + 4] = (V)_mm512_mask_shuffle_f64x2(r[i], 0xff, r[i], r[i + 4], 0xdd);
-    }
+    transpose_blocks<8>(r, v);
     return;
   }
 #endif
