@@ -17,12 +17,12 @@
 
 #include <atomic>
 #include <cmath>
-#if defined(__AVX2__) || defined(__AVX512F__)
-#include <immintrin.h>
-#endif
 #include <cstdint>
 #include <type_traits>
 #include <vector>
+#if defined(__AVX2__) || defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 #include "small_matrix.h"
 

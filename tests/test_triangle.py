@@ -1,7 +1,7 @@
-"""Segment-triangle closest points (torch_cmtm.costs.triangle) against independent routes: trimesh's
-point-triangle closest points, the torch closed form of segment-segment distance, and a bounded 1-D
-minimisation of the point-to-triangle distance along the segment (convex in the segment's parameter); and
-the exact capsule-mesh pair distances that replace fcl's GJK, against the same oracle over every face."""
+"""Segment-triangle closest points (torch_cmtm.costs.triangle) against independent routes: the torch
+closed form of segment-segment distance, and a bounded 1-D minimisation of the point-to-triangle distance
+along the segment (convex in the segment's parameter); and the exact capsule-mesh pair distances that
+replace fcl's GJK, against a brute-force minimum over every face."""
 import numpy as np
 import pytest
 import torch
@@ -11,8 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from torch_cmtm.costs import Capsule, Mesh, closed_form as cf
 from torch_cmtm.costs.shape_pairs import ShapePairs
-from torch_cmtm.costs.triangle import (closest_point_triangle, closest_points_segment_triangle,
-                                       closest_points_segments, refine_segment_mesh, vertex_faces)
+from torch_cmtm.costs.triangle import (closest_points_segment_triangle, closest_points_segments,
+                                       refine_segment_mesh, vertex_faces)
 
 
 def _triangles(rng, n):
@@ -20,19 +20,6 @@ def _triangles(rng, n):
     tri[: n // 10, 2] = tri[: n // 10, 1] + 1e-9 * rng.normal(size=(n // 10, 3))  # slivers
     tri[n // 10: n // 5, 2] = 0.5 * (tri[n // 10: n // 5, 0] + tri[n // 10: n // 5, 1])  # degenerate: a segment
     return tri
-
-
-def test_point_triangle_equals_trimesh():
-    rng = np.random.default_rng(0)
-    tri = _triangles(rng, 4000)
-    x = 2.0 * rng.normal(size=(4000, 3))
-    ours = closest_point_triangle(x, tri[:, 0], tri[:, 1], tri[:, 2])
-    ref = trimesh.triangles.closest_point(tri, x)
-    d_ours, d_ref = np.linalg.norm(ours - x, axis=1), np.linalg.norm(ref - x, axis=1)
-    assert np.abs(d_ours - d_ref).max() < 1e-12 * (1 + d_ref.max())
-    ok = np.ones(len(tri), bool)
-    ok[: 800] = False  # slivers and segments: the nearest point is not unique to rounding
-    assert np.abs(ours - ref)[ok].max() < 1e-12
 
 
 def test_segments_equal_the_torch_closed_form():
@@ -115,5 +102,5 @@ def test_refinement_walks_to_the_nearest_face():
     S, T = closest_points_segment_triangle(p0[:, None], p1[:, None], V[F][None])
     d = np.linalg.norm(S - T, axis=-1)                  # (50, F): every face
     far = np.argmax(d, 1)                               # start on the far side of the sphere
-    s, t, face = refine_segment_mesh(p0, p1, V, F, ring, far)
+    s, t = refine_segment_mesh(p0, p1, V, F, ring, far)
     assert np.abs(np.linalg.norm(s - t, axis=1) - d.min(1)).max() < 1e-15

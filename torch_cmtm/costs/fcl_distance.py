@@ -349,12 +349,12 @@ class FCLPairSet:
             # the capsule's axis in the mesh's coordinates
             e0, e1 = (np.einsum("nji,nj->ni", Rm, np.einsum("nij,j->ni", R[i, c], x) + p[i, c] - pm)
                       for x in (C.p0, C.p1))
-            sa, tm, _ = refine_segment_mesh(e0, e1, M.vertices, M.faces, ring, rows[:, 4])
+            sa, tm = refine_segment_mesh(e0, e1, M.vertices, M.faces, ring, rows[:, 4])
             sa, tm = np.einsum("nij,nj->ni", Rm, sa) + pm, np.einsum("nij,nj->ni", Rm, tm) + pm
             dist = np.linalg.norm(sa - tm, axis=1)
             n = (sa - tm) / np.maximum(dist, 1e-300)[:, None]   # from the mesh towards the capsule
             wc = sa - C.radius * n
-            first = np.array([self.pairs[j][0] == m for j in k])  # the mesh is shape a of the pair
+            first = np.asarray(self.pairs)[k, 0] == m  # the mesh is shape a of the pair
             D[i, k] = dist - C.radius
             Nrm[i, k] = np.where(first[:, None], n, -n)
             WA[i, k] = np.where(first[:, None], tm, wc)

@@ -7,15 +7,15 @@ gradient, by as much; now and then the triangle it reports is not the nearest on
 a vertex with the best one so far, computing exact distances, until none is nearer.
 
 When a segment and a triangle do not intersect, their closest pair has an end of the segment against the
-triangle or the segment against an edge of the triangle: the best of those five candidates (Ericson,
-*Real-Time Collision Detection*, 5.1.5 and 5.1.9).
+triangle (trimesh's point-triangle query) or the segment against an edge of the triangle (Ericson,
+*Real-Time Collision Detection*, 5.1.9): the best of those five candidates.
 """
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
-__all__ = ["closest_point_triangle", "closest_points_segments", "closest_points_segment_triangle",
-           "vertex_faces", "refine_segment_mesh"]
+__all__ = ["closest_points_segments", "closest_points_segment_triangle", "vertex_faces", "refine_segment_mesh"]
 
 
 def _dot(a, b):
@@ -26,27 +26,6 @@ def _ratio(num, den):
     """``num / den`` (0 where ``den`` is 0)."""
     ok = den != 0
     return np.where(ok, num / np.where(ok, den, 1.0), 0.0)
-
-
-def closest_point_triangle(x, a, b, c):
-    """The points of the triangles ``abc`` nearest to ``x`` (all ``(..., 3)``), by the Voronoi regions of
-    the vertices, edges and face."""
-    ab, ac = b - a, c - a
-    d1, d2 = _dot(ab, x - a), _dot(ac, x - a)
-    d3, d4 = _dot(ab, x - b), _dot(ac, x - b)
-    d5, d6 = _dot(ab, x - c), _dot(ac, x - c)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    den = va + vb + vc
-    conds = [(d1 <= 0) & (d2 <= 0), (d3 >= 0) & (d4 <= d3), (vc <= 0) & (d1 >= 0) & (d3 <= 0),
-             (d6 >= 0) & (d5 <= d6), (vb <= 0) & (d2 >= 0) & (d6 <= 0),
-             (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)]
-    e = lambda t: t[..., None]  # noqa: E731
-    choices = [a, b, a + e(_ratio(d1, d1 - d3)) * ab, c, a + e(_ratio(d2, d2 - d6)) * ac,
-               b + e(_ratio(d4 - d3, (d4 - d3) + (d5 - d6))) * (c - b)]
-    out = a + e(_ratio(vb, den)) * ab + e(_ratio(vc, den)) * ac
-    for cond, ch in zip(reversed(conds), reversed(choices)):  # the first region that holds wins
-        out = np.where(cond[..., None], ch, out)
-    return out
 
 
 def closest_points_segments(p0, p1, q0, q1):
@@ -69,8 +48,9 @@ def closest_points_segment_triangle(p0, p1, tri):
     ``p0, p1 (..., 3)`` and triangles ``tri (..., 3, 3)`` (broadcast) that do not intersect."""
     a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
     P0, P1, a, b, c = np.broadcast_arrays(p0, p1, a, b, c)
+    flat = np.stack((a, b, c), -2).reshape(-1, 3, 3)
     seg = [P0, P1]
-    on_tri = [closest_point_triangle(P0, a, b, c), closest_point_triangle(P1, a, b, c)]
+    on_tri = [trimesh.triangles.closest_point(flat, x.reshape(-1, 3)).reshape(x.shape) for x in (P0, P1)]
     for u, v in ((a, b), (b, c), (c, a)):
         s, t = closest_points_segments(P0, P1, u, v)
         seg.append(s)
@@ -96,8 +76,7 @@ def vertex_faces(faces: np.ndarray) -> np.ndarray:
 
 
 def refine_segment_mesh(p0, p1, vertices, faces, ring, start):
-    """Exact closest points ``(on the segment, on the mesh)`` ``(Q, 3)`` each and the faces ``(Q,)`` for
-    segments ``p0, p1 (Q, 3)`` in the mesh's coordinates, walking from the faces ``start (Q,)`` through
+    """Exact closest points ``(on the segment, on the mesh)`` ``(Q, 3)`` each for segments ``p0, p1 (Q, 3)`` in the mesh's coordinates, walking from the faces ``start (Q,)`` through
     ``ring`` (:func:`vertex_faces`) while a face that shares a vertex with the best one is nearer; all
     queries at once."""
     Q = len(start)
@@ -121,4 +100,4 @@ def refine_segment_mesh(p0, p1, vertices, faces, ring, start):
         act = act[moved]
         if len(act) == 0:
             break
-    return S_best, T_best, face
+    return S_best, T_best
